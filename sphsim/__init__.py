@@ -1,0 +1,3 @@
+"""sphsim: smoothed particle hydrodynamics for astrophysical gas dynamics (Numba)."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""Input/output at the edges of a run: snapshots, checkpoints, diagnostics."""

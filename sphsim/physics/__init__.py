@@ -1,0 +1,1 @@
+"""Physics kernels: numpy/numba only; never imports config, CLI or I/O."""
