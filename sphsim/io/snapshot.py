@@ -1,0 +1,246 @@
+"""GADGET-style HDF5 snapshots (readable by yt, pynbody and h5py); see INTERFACE.md.
+
+Files are written atomically: to ``NAME.tmp`` in the same folder, flushed and fsynced, then
+renamed, so a killed process never leaves a partial snapshot under the final name.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Optional
+
+import h5py
+import numpy as np
+
+from sphsim.state import ParticleState, SinkState
+from sphsim.units import Units
+
+
+class SnapshotError(Exception):
+    """A file that is missing, unreadable or not an sphsim/GADGET snapshot."""
+
+
+@dataclass
+class Snapshot:
+    time: float
+    gas: ParticleState
+    sinks: SinkState
+    units: Units
+    ndim: int
+    box_size: float
+    scenario: str
+    kernel: str
+    config_yaml: str
+    extra: dict  # optional datasets read back (Acceleration, Potential)
+
+
+def atomic_h5_write(path: str, writer) -> None:
+    """Call ``writer(h5file)`` on ``path + '.tmp'``, fsync it, then rename onto ``path``."""
+    tmp = path + ".tmp"
+    with h5py.File(tmp, "w") as f:
+        writer(f)
+        f.flush()
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    try:
+        dfd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        os.fsync(dfd)
+        os.close(dfd)
+    except OSError:
+        pass
+
+
+def _b(s: str):
+    return np.bytes_(s)
+
+
+def write_snapshot(path: str, time: float, gas: ParticleState, sinks: Optional[SinkState], units: Units,
+                   ndim: int, scenario: str, kernel: str, config_yaml: str, box_size: float = 0.0,
+                   extra_fields=()) -> None:
+    """Write one snapshot in the contract's format."""
+    nsink = 0 if sinks is None else sinks.n
+
+    def writer(f):
+        npart = np.array([gas.n, 0, 0, 0, 0, nsink], dtype=np.uint32)
+        hd = f.create_group("Header")
+        hd.attrs["Time"] = float(time)
+        hd.attrs["NumPart_ThisFile"] = npart
+        hd.attrs["NumPart_Total"] = npart
+        hd.attrs["NumPart_Total_HighWord"] = np.zeros(6, dtype=np.uint32)
+        hd.attrs["MassTable"] = np.zeros(6, dtype=np.float64)
+        hd.attrs["BoxSize"] = float(box_size)
+        hd.attrs["Redshift"] = 0.0
+        hd.attrs["NumFilesPerSnapshot"] = np.int32(1)
+        hd.attrs["Dimension"] = np.int32(ndim)
+        hd.attrs["Code"] = _b("sphsim")
+        hd.attrs["Scenario"] = _b(scenario)
+        hd.attrs["Kernel"] = _b(kernel)
+        hd.attrs["Flag_Sfr"] = np.int32(0)
+        hd.attrs["Flag_Cooling"] = np.int32(0)
+        hd.attrs["Flag_Feedback"] = np.int32(0)
+        hd.attrs["Flag_DoublePrecision"] = np.int32(1)
+        hd.attrs["Omega0"] = 0.0
+        hd.attrs["OmegaLambda"] = 0.0
+        hd.attrs["HubbleParam"] = 1.0
+        un = f.create_group("Units")
+        un.attrs["Unit length in cgs (U_L)"] = float(units.U_L)
+        un.attrs["Unit mass in cgs (U_M)"] = float(units.U_M)
+        un.attrs["Unit time in cgs (U_t)"] = float(units.U_t)
+        un.attrs["Unit current in cgs (U_I)"] = 1.0
+        un.attrs["Unit temperature in cgs (U_T)"] = 1.0
+        pa = f.create_group("Parameters")
+        pa.attrs["yaml"] = _b(config_yaml)
+        g = f.create_group("PartType0")
+        g["Coordinates"] = gas.pos
+        g["Velocities"] = gas.vel
+        g["Masses"] = gas.mass
+        g["ParticleIDs"] = gas.ids.astype(np.uint64)
+        g["Density"] = gas.rho
+        g["SmoothingLength"] = gas.h
+        g["InternalEnergy"] = gas.u
+        g["Pressure"] = gas.P
+        if "Acceleration" in extra_fields:
+            g["Acceleration"] = gas.acc
+        if "Potential" in extra_fields:
+            g["Potential"] = gas.pot
+        if nsink:
+            s = f.create_group("PartType5")
+            s["Coordinates"] = sinks.pos
+            s["Velocities"] = sinks.vel
+            s["Masses"] = sinks.mass
+            s["ParticleIDs"] = sinks.ids.astype(np.uint64)
+            s["AccretionRadius"] = sinks.racc
+            s["SpinAngularMomentum"] = sinks.spin
+            if "Acceleration" in extra_fields:
+                s["Acceleration"] = sinks.acc
+            if "Potential" in extra_fields:
+                s["Potential"] = sinks.pot
+
+    atomic_h5_write(path, writer)
+
+
+def _attr_str(v) -> str:
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray):
+        return _attr_str(v.item())
+    return str(v)
+
+
+def read_snapshot(path: str, validate: bool = True) -> Snapshot:
+    """Read a snapshot written by sphsim (or any GADGET-style HDF5 file with PartType0).
+
+    Raises :class:`SnapshotError` with a message naming the file and the problem when the
+    file is missing, truncated, lacks required datasets, or holds non-finite/invalid values.
+    """
+    if not os.path.exists(path):
+        raise SnapshotError(f"snapshot file '{path}' does not exist: check the path")
+    try:
+        f = h5py.File(path, "r")
+    except (OSError, ValueError) as e:
+        raise SnapshotError(f"'{path}' is not a readable HDF5 file (truncated or another format): {e}")
+    try:
+        with f:
+            if "PartType0" not in f or "Header" not in f:
+                raise SnapshotError(f"'{path}' is not a GADGET-style snapshot: it has no /Header or /PartType0 group")
+            hd = f["Header"].attrs
+            g = f["PartType0"]
+            for k in ("Coordinates", "Masses"):
+                if k not in g:
+                    raise SnapshotError(f"'{path}': /PartType0/{k} is missing")
+            pos = np.asarray(g["Coordinates"][...], dtype=np.float64)
+            n = pos.shape[0]
+            if pos.ndim != 2 or pos.shape[1] not in (2, 3):
+                raise SnapshotError(f"'{path}': /PartType0/Coordinates must have shape (N, 3), got {pos.shape}")
+
+            def ds(grp, name, shape, default=0.0):
+                if name in grp:
+                    a = np.asarray(grp[name][...], dtype=np.float64)
+                    if a.shape[0] != shape[0]:
+                        raise SnapshotError(f"'{path}': {grp.name}/{name} has {a.shape[0]} rows, expected {shape[0]}")
+                    return a.reshape(shape) if a.size == np.prod(shape) else a
+                return np.full(shape, default)
+
+            vel = ds(g, "Velocities", (n, 3)) if "Velocities" in g else np.zeros((n, 3))
+            if vel.shape[1] == 2:
+                vel = np.hstack([vel, np.zeros((n, 1))])
+            if pos.shape[1] == 2:
+                pos = np.hstack([pos, np.zeros((n, 1))])
+            mass = ds(g, "Masses", (n,))
+            ids = np.asarray(g["ParticleIDs"][...], dtype=np.uint64) if "ParticleIDs" in g else np.arange(n, dtype=np.uint64)
+            gas = ParticleState.from_arrays(pos, vel, mass, u=ds(g, "InternalEnergy", (n,)),
+                                            h=ds(g, "SmoothingLength", (n,)), ids=ids)
+            gas.rho[:] = ds(g, "Density", (n,))
+            gas.P[:] = ds(g, "Pressure", (n,))
+            extra = {}
+            if "Acceleration" in g:
+                extra["Acceleration"] = np.asarray(g["Acceleration"][...])
+                gas.acc[:] = extra["Acceleration"]
+            if "Potential" in g:
+                extra["Potential"] = np.asarray(g["Potential"][...])
+                gas.pot[:] = extra["Potential"]
+            sinks = SinkState.empty(0)
+            if "PartType5" in f:
+                s = f["PartType5"]
+                ns = s["Masses"].shape[0]
+                sinks = SinkState.empty(ns)
+                sinks.pos[:] = s["Coordinates"][...]
+                sinks.vel[:] = s["Velocities"][...]
+                sinks.mass[:] = s["Masses"][...]
+                sinks.ids[:] = s["ParticleIDs"][...]
+                if "AccretionRadius" in s:
+                    sinks.racc[:] = s["AccretionRadius"][...]
+                if "SpinAngularMomentum" in s:
+                    sinks.spin[:] = s["SpinAngularMomentum"][...]
+            units = Units()
+            if "Units" in f:
+                ua = f["Units"].attrs
+                UL = float(ua.get("Unit length in cgs (U_L)", 1.0))
+                UM = float(ua.get("Unit mass in cgs (U_M)", 1.0))
+                Ut = float(ua.get("Unit time in cgs (U_t)", 1.0))
+                units = _units_from_factors(UL, UM, Ut)
+            cfg = _attr_str(f["Parameters"].attrs["yaml"]) if "Parameters" in f and "yaml" in f["Parameters"].attrs else ""
+            snap = Snapshot(time=float(hd.get("Time", 0.0)), gas=gas, sinks=sinks, units=units,
+                            ndim=int(hd.get("Dimension", 3)), box_size=float(hd.get("BoxSize", 0.0)),
+                            scenario=_attr_str(hd.get("Scenario", b"unknown")),
+                            kernel=_attr_str(hd.get("Kernel", b"cubic_spline")), config_yaml=cfg, extra=extra)
+    except SnapshotError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise SnapshotError(f"'{path}' could not be read as a snapshot ({type(e).__name__}: {e})")
+    if validate:
+        validate_particles(snap.gas, path)
+    return snap
+
+
+def validate_particles(gas: ParticleState, path: str = "input") -> None:
+    if gas.n < 1:
+        raise SnapshotError(f"'{path}' holds no gas particles")
+    for name in ("pos", "vel", "mass", "u", "h"):
+        a = getattr(gas, name)
+        if not np.all(np.isfinite(a)):
+            bad = int(np.argwhere(~np.isfinite(a.reshape(a.shape[0], -1)).any(axis=1))[0, 0])
+            raise SnapshotError(f"'{path}': non-finite {name} for particle index {bad} (id {int(gas.ids[bad])})")
+    if np.any(gas.mass <= 0):
+        bad = int(np.argmax(gas.mass <= 0))
+        raise SnapshotError(f"'{path}': particle index {bad} has non-positive mass {gas.mass[bad]}")
+    if np.any(gas.u < 0):
+        bad = int(np.argmax(gas.u < 0))
+        raise SnapshotError(f"'{path}': particle index {bad} has negative internal energy {gas.u[bad]}")
+
+
+def _units_from_factors(UL, UM, Ut) -> Units:
+    from sphsim.units import LENGTH, MASS, TIME
+    if UL == 1.0 and UM == 1.0 and Ut == 1.0:
+        return Units()
+
+    def name(table, v):
+        for k, x in table.items():
+            if abs(x / v - 1) < 1e-9:
+                return k
+        return f"{v:g} cgs"
+    return Units(length=name(LENGTH, UL), mass=name(MASS, UM), time=name(TIME, Ut), U_L=UL, U_M=UM, U_t=Ut)
