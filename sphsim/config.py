@@ -1,0 +1,356 @@
+"""Run configuration: YAML -> validated, fully resolved schema (pydantic v2).
+
+Every key has a default and a one-line description (``sphsim config`` prints the resolved
+tree).  Unknown keys are errors that name the closest valid key.  ``--set a.b.c=value``
+overrides are applied to the raw YAML tree before validation, values parsed as YAML.
+``initial_conditions`` is validated against the chosen scenario's own parameter model.
+"""
+from __future__ import annotations
+
+import difflib
+import hashlib
+import os
+from typing import Any, List, Literal, Optional, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from sphsim.units import LENGTH, MASS, TIME
+
+
+class ConfigError(Exception):
+    """Bad input: the message names the key or file and the fix (CLI exit code 2)."""
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class UnitsCfg(_M):
+    length: str = Field("au", description="length unit: " + ", ".join(LENGTH))
+    mass: str = Field("msun", description="mass unit: " + ", ".join(MASS))
+    time: str = Field("yr", description="time unit: " + ", ".join(TIME))
+
+    @field_validator("length")
+    @classmethod
+    def _l(cls, v):
+        if v not in LENGTH:
+            raise ValueError(f"unknown length unit '{v}'; choose one of {', '.join(LENGTH)}")
+        return v
+
+    @field_validator("mass")
+    @classmethod
+    def _m(cls, v):
+        if v not in MASS:
+            raise ValueError(f"unknown mass unit '{v}'; choose one of {', '.join(MASS)}")
+        return v
+
+    @field_validator("time")
+    @classmethod
+    def _t(cls, v):
+        if v not in TIME:
+            raise ValueError(f"unknown time unit '{v}'; choose one of {', '.join(TIME)}")
+        return v
+
+
+class DomainCfg(_M):
+    periodic: bool = Field(False, description="periodic box in all directions (hydro-only runs)")
+    box_size: Optional[List[float]] = Field(None, description="periodic box lengths [Lx, Ly, Lz], centred on the origin; null: the scenario's box")
+
+
+class GravityCfg(_M):
+    enabled: bool = Field(True, description="self-gravity on/off (off: never computed)")
+    method: Literal["tree", "direct"] = Field("tree", description="tree (Barnes-Hut) or direct O(N^2) summation")
+    theta: float = Field(0.7, ge=0.0, description="Barnes-Hut opening angle (0.5-0.7 accurate; >1 warns)")
+    softening: float = Field(0.01, gt=0.0, description="Plummer-equivalent softening length (spline softening, Newtonian beyond 2.8x)")
+    multipole: Literal[1, 2] = Field(2, description="1: monopole, 2: monopole + quadrupole")
+    adaptive_softening: bool = Field(False, description="soften gas with its SPH smoothing length (max of it and `softening`)")
+    leaf_size: int = Field(16, ge=1, le=256, description="maximum particles per tree leaf")
+
+
+class HydroCfg(_M):
+    enabled: bool = Field(True, description="SPH hydrodynamics on/off (off: no density loop, pressure-free)")
+    kernel: Literal["cubic_spline", "wendland_c2", "wendland_c4", "quintic"] = Field("cubic_spline", description="SPH kernel")
+    n_neighbours: float = Field(50, gt=1, description="target neighbour count within the support radius (sets eta)")
+    smoothing: Literal["adaptive", "fixed"] = Field("adaptive", description="adaptive h (grad-h SPH) or fixed h (the seed design)")
+    h_tolerance: float = Field(1e-4, gt=0, lt=0.1, description="relative tolerance of the smoothing-length iteration")
+    h_fixed: Optional[float] = Field(None, gt=0, description="support radius for smoothing: fixed (null: from the initial density)")
+
+
+class EosCfg(_M):
+    type: Literal["isothermal", "polytropic", "adiabatic", "barotropic"] = Field("adiabatic", description="equation of state")
+    K: float = Field(1.0, gt=0, description="polytropic constant in P = K rho^gamma")
+    gamma: float = Field(5.0 / 3.0, gt=0, description="adiabatic/polytropic index")
+    cs: float = Field(1.0, gt=0, description="isothermal sound speed (isothermal, barotropic)")
+    rho_crit: float = Field(1.0, gt=0, description="barotropic: density above which the gas stiffens as rho^gamma")
+
+
+class ViscosityCfg(_M):
+    alpha: float = Field(1.0, ge=0, description="artificial viscosity alpha (initial value if time-dependent)")
+    beta: float = Field(2.0, ge=0, description="artificial viscosity beta")
+    form: Literal["signal", "classic"] = Field("signal", description="signal: Monaghan (1997) signal velocity; classic: Monaghan & Pongracic (1985)")
+    switch: Literal["none", "balsara"] = Field("balsara", description="shear-flow limiter (Balsara 1995)")
+    time_dependent: bool = Field(False, description="Morris & Monaghan (1997) time-dependent alpha")
+    alpha_min: float = Field(0.1, ge=0, description="time-dependent alpha: floor")
+    alpha_max: float = Field(1.0, ge=0, description="time-dependent alpha: ceiling")
+    conductivity: float = Field(0.0, ge=0, description="artificial conductivity alpha_u (Price 2008), 0 = off")
+
+
+class SinksCfg(_M):
+    enabled: bool = Field(False, description="sink particle creation and accretion")
+    density_threshold: float = Field(1e6, gt=0, description="gas density above which a particle may become a sink")
+    accretion_radius: float = Field(0.01, gt=0, description="sink accretion radius (also its softening)")
+    strict: bool = Field(False, description="also require an orbit that stays inside the accretion radius")
+    merge: bool = Field(False, description="merge sinks whose accretion radii overlap and are bound")
+    check_bound: bool = Field(True, description="apply the Bate et al. (1995) boundedness and energy tests at creation")
+
+
+class ExternalPotentialCfg(_M):
+    type: Literal["point_mass", "plummer", "hernquist", "nfw", "miyamoto_nagai", "logarithmic"] = Field(
+        "hernquist", description="static potential centred on the origin")
+    mass: float = Field(1.0, gt=0, description="mass parameter (NFW: M_s = 4 pi rho_s r_s^3)")
+    a: float = Field(1.0, gt=0, description="scale length (Plummer a, Hernquist a, NFW r_s, Miyamoto-Nagai a, logarithmic core r_c)")
+    b: float = Field(0.1, ge=0, description="Miyamoto-Nagai vertical scale b")
+    v0: float = Field(1.0, gt=0, description="logarithmic: asymptotic circular speed")
+    q: float = Field(1.0, gt=0, description="logarithmic: axis ratio of the potential in z")
+
+
+class PhysicsCfg(_M):
+    gravity: GravityCfg = Field(default_factory=GravityCfg, description="self-gravity")
+    hydro: HydroCfg = Field(default_factory=HydroCfg, description="SPH hydrodynamics")
+    eos: EosCfg = Field(default_factory=EosCfg, description="equation of state")
+    viscosity: ViscosityCfg = Field(default_factory=ViscosityCfg, description="artificial viscosity")
+    sinks: SinksCfg = Field(default_factory=SinksCfg, description="sink particles")
+    external_potential: Optional[ExternalPotentialCfg] = Field(None, description="static external potential, null = none")
+
+
+class IntegratorCfg(_M):
+    courant: float = Field(0.3, gt=0, le=1.0, description="Courant factor: dt <= courant * h / v_signal")
+    eta_accel: float = Field(0.05, gt=0, le=1.0, description="acceleration criterion dt <= sqrt(eta_accel * h / |a|)")
+    dt_max: Optional[float] = Field(None, gt=0, description="largest allowed step (null: snapshot_dt)")
+    dt_min: float = Field(1e-12, gt=0, description="a step below this stops the run (exit 3)")
+    timesteps: Literal["global", "individual"] = Field("global", description="global step, or individual power-of-two block steps")
+    max_rungs: int = Field(12, ge=0, le=30, description="individual steps: depth of the power-of-two hierarchy")
+
+
+class TimeCfg(_M):
+    t_end: float = Field(1.0, gt=0, description="end time of the run")
+
+
+class OutputCfg(_M):
+    snapshot_dt: float = Field(0.05, gt=0, description="interval between snapshots")
+    checkpoint_wall_s: float = Field(600.0, gt=0, description="wall-clock seconds between checkpoints")
+    extra_fields: List[Literal["Acceleration", "Potential"]] = Field(default_factory=list, description="extra snapshot datasets")
+
+
+class Config(_M):
+    scenario: str = Field("protostar", description="built-in generator name (see `sphsim scenarios`) or `file`")
+    description: str = Field("", description="free text")
+    preset: Optional[Literal["fast", "balanced", "accurate"]] = Field(None, description="speed/accuracy preset (docs/accuracy.md); explicit keys win")
+    dimensions: Literal[2, 3] = Field(3, description="3 (octree) or 2 (quadtree)")
+    units: Union[Literal["code"], UnitsCfg] = Field("code", description="`code` (G = 1) or {length, mass, time}")
+    domain: DomainCfg = Field(default_factory=DomainCfg, description="simulation domain")
+    initial_conditions: dict = Field(default_factory=dict, description="generator keys (see `sphsim scenarios`)")
+    physics: PhysicsCfg = Field(default_factory=PhysicsCfg, description="physics modules")
+    integrator: IntegratorCfg = Field(default_factory=IntegratorCfg, description="time integration")
+    time: TimeCfg = Field(default_factory=TimeCfg, description="run length")
+    output: OutputCfg = Field(default_factory=OutputCfg, description="output cadence")
+
+    @model_validator(mode="after")
+    def _cross(self):
+        p = self.physics
+        if p.eos.type in ("adiabatic", "polytropic", "barotropic") and p.eos.gamma <= 1.0 and p.hydro.enabled:
+            raise ValueError(f"physics.eos.gamma must be > 1 for a {p.eos.type} equation of state (got {p.eos.gamma}); "
+                             f"use e.g. 1.6667, or eos.type: isothermal")
+        if self.domain.periodic and p.gravity.enabled:
+            raise ValueError("periodic self-gravity is not supported: set physics.gravity.enabled: false "
+                             "or domain.periodic: false")
+        if self.domain.periodic and p.external_potential is not None:
+            raise ValueError("physics.external_potential cannot be combined with domain.periodic: true")
+        if p.viscosity.alpha_max < p.viscosity.alpha_min:
+            raise ValueError("physics.viscosity.alpha_max must be >= alpha_min")
+        if self.domain.box_size is not None and (len(self.domain.box_size) != 3 or min(self.domain.box_size) <= 0):
+            raise ValueError("domain.box_size must be three positive lengths [Lx, Ly, Lz]")
+        return self
+
+
+# ---------------------------------------------------------------------------------------
+PRESETS = {
+    "fast": {"physics": {"gravity": {"theta": 1.0, "multipole": 1}}, "integrator": {"courant": 0.4}},
+    "balanced": {"physics": {"gravity": {"theta": 0.7, "multipole": 2}}, "integrator": {"courant": 0.3}},
+    "accurate": {"physics": {"gravity": {"theta": 0.5, "multipole": 2}}, "integrator": {"courant": 0.15}},
+}
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _valid_keys(model: type, prefix: str = "") -> list[str]:
+    keys = []
+    for name, f in model.model_fields.items():
+        full = f"{prefix}{name}"
+        keys.append(full)
+        ann = f.annotation
+        for t in getattr(ann, "__args__", (ann,)):
+            if isinstance(t, type) and issubclass(t, BaseModel):
+                keys += _valid_keys(t, full + ".")
+    return keys
+
+
+def _closest(key: str, candidates: list[str]) -> str:
+    m = difflib.get_close_matches(key, candidates, n=1, cutoff=0.5)
+    if not m:
+        leaf = key.rsplit(".", 1)[-1]
+        leaves = {c.rsplit(".", 1)[-1]: c for c in candidates}
+        mm = difflib.get_close_matches(leaf, list(leaves), n=1, cutoff=0.5)
+        m = [leaves[mm[0]]] if mm else []
+    return f" Did you mean '{m[0]}'?" if m else ""
+
+
+def _format_errors(e: ValidationError, model: type, prefix: str, source: str) -> str:
+    lines = []
+    cands = _valid_keys(model, prefix)
+    for err in e.errors():
+        loc = prefix + ".".join(str(x) for x in err["loc"] if not isinstance(x, int) or True)
+        loc = loc.replace(".__root__", "")
+        if err["type"] == "extra_forbidden":
+            lines.append(f"unknown key '{loc}' in {source}.{_closest(loc, cands)}")
+        elif err["type"] in ("value_error", "assertion_error") and not err["loc"]:
+            lines.append(f"{err['msg'].removeprefix('Value error, ')} ({source})")
+        else:
+            val = err.get("input")
+            sval = "" if isinstance(val, dict) else f" (got {val!r})"
+            lines.append(f"key '{loc}' in {source}: {err['msg']}{sval}.")
+    return "\n".join(lines)
+
+
+def parse_set(items: list[str] | None) -> dict:
+    """Turn ``['a.b=1', 'c=[1,2]']`` into a nested dict, values parsed as YAML."""
+    out: dict = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--set '{item}' is not KEY=VALUE; write e.g. --set physics.gravity.theta=0.5")
+        key, val = item.split("=", 1)
+        key = key.strip()
+        if not key:
+            raise ConfigError(f"--set '{item}' has an empty key")
+        try:
+            v = yaml.safe_load(val) if val.strip() != "" else None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {key}: value '{val}' is not valid YAML ({e})")
+        d = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise ConfigError(f"--set {key}: '{p}' is set twice with different shapes")
+        d[parts[-1]] = v
+    return out
+
+
+def load_yaml(path: str) -> dict:
+    if not os.path.exists(path):
+        raise ConfigError(f"config file '{path}' does not exist: check the path (configs/ holds the built-in scenes)")
+    try:
+        with open(path) as f:
+            raw = yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"config file '{path}' is not valid YAML{where}: {getattr(e, 'problem', e)}. "
+                          f"Fix the syntax (indentation, 'key: value' pairs) and run again.")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"config file '{path}' cannot be read: {e}")
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"config file '{path}' must hold a YAML mapping of keys (scenario:, physics:, ...), "
+                          f"not a {type(raw).__name__}")
+    return raw
+
+
+def resolve(raw: dict, overrides: dict | None = None, source: str = "config") -> dict:
+    """Validate ``raw`` (+ overrides) and return the fully resolved config as a plain dict."""
+    raw = _deep_merge(raw, overrides or {})
+    preset = raw.get("preset")
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ConfigError(f"key 'preset' in {source}: unknown preset '{preset}'; choose fast, balanced or accurate")
+        raw = _deep_merge(PRESETS[preset], raw)
+    try:
+        cfg = Config.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(_format_errors(e, Config, "", source))
+    from sphsim.scenarios.base import all_scenarios
+    scen = all_scenarios()
+    if cfg.scenario not in scen and cfg.scenario != "file":
+        raise ConfigError(f"key 'scenario' in {source}: unknown scenario '{cfg.scenario}'."
+                          f"{_closest(cfg.scenario, list(scen))} Run `sphsim scenarios` for the list, or use `file`.")
+    if cfg.scenario == "file":
+        from sphsim.scenarios.file import Params as FileParams
+        pmodel = FileParams
+    else:
+        pmodel = scen[cfg.scenario].params
+    try:
+        ic = pmodel.model_validate(cfg.initial_conditions)
+    except ValidationError as e:
+        raise ConfigError(_format_errors(e, pmodel, "initial_conditions.", source))
+    out = cfg.model_dump(mode="json")
+    out["initial_conditions"] = ic.model_dump(mode="json")
+    # canonical key order for printing
+    order = list(Config.model_fields)
+    return {k: out[k] for k in order}
+
+
+def load_config(path: str, sets: list[str] | None = None) -> dict:
+    raw = load_yaml(path)
+    return resolve(raw, parse_set(sets), source=f"'{path}'" + (" (with --set)" if sets else ""))
+
+
+def dump_yaml(cfg: dict) -> str:
+    return yaml.safe_dump(cfg, sort_keys=False, default_flow_style=False, width=100)
+
+
+def physics_hash(cfg: dict) -> str:
+    """Hash of everything that must match for an exact resume (all but time.t_end and output.*)."""
+    c = {k: v for k, v in cfg.items() if k not in ("output", "time", "description")}
+    return hashlib.sha256(yaml.safe_dump(c, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def resume_mismatch(old: dict, new: dict, prefix: str = "") -> Optional[str]:
+    """First dotted key (outside time.t_end, output.*, description) whose value differs."""
+    for k in sorted(set(old) | set(new)):
+        full = f"{prefix}{k}"
+        if full in ("time.t_end", "description") or full.startswith("output"):
+            continue
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            r = resume_mismatch(a, b, full + ".")
+            if r:
+                return r
+        elif a != b:
+            return full
+    return None
+
+
+def describe_keys(model: type = Config, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """(dotted key, default, description) for every key, for docs and `sphsim config --explain`."""
+    rows = []
+    for name, f in model.model_fields.items():
+        full = f"{prefix}{name}"
+        ann = f.annotation
+        sub = [t for t in getattr(ann, "__args__", (ann,)) if isinstance(t, type) and issubclass(t, BaseModel)]
+        if sub:
+            rows.append((full, None, f.description or ""))
+            rows += describe_keys(sub[0], full + ".")
+        else:
+            d = f.default_factory() if f.default_factory else f.default
+            rows.append((full, d, f.description or ""))
+    return rows
