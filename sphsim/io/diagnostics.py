@@ -1,0 +1,94 @@
+"""Per-step diagnostics: conserved quantities of gas + sinks, one CSV row per step.
+
+Columns (INTERFACE.md order, more may follow):
+step,time,dt,n_gas,n_sink,mass,e_kin,e_therm,e_pot,e_tot,px,py,pz,lx,ly,lz,wall_s, then
+energy_error (|E - E0| / |E0|, E0 at step 0), n_active, rho_max, h_min.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+COLUMNS = ["step", "time", "dt", "n_gas", "n_sink", "mass", "e_kin", "e_therm", "e_pot", "e_tot",
+           "px", "py", "pz", "lx", "ly", "lz", "wall_s", "energy_error", "n_active", "rho_max", "h_min"]
+
+
+def conserved(gas, sinks, e_therm_specific, e_pot):
+    """Totals over gas and sinks: mass, kinetic energy, momentum, angular momentum (incl. sink spin)."""
+    m = gas.mass
+    mass = float(np.sum(m))
+    ekin = 0.5 * float(np.sum(m * np.sum(gas.vel ** 2, axis=1)))
+    p = np.sum(m[:, None] * gas.vel, axis=0)
+    L = np.sum(m[:, None] * np.cross(gas.pos, gas.vel), axis=0)
+    if sinks is not None and sinks.n:
+        ms = sinks.mass
+        mass += float(np.sum(ms))
+        ekin += 0.5 * float(np.sum(ms * np.sum(sinks.vel ** 2, axis=1)))
+        p = p + np.sum(ms[:, None] * sinks.vel, axis=0)
+        L = L + np.sum(ms[:, None] * np.cross(sinks.pos, sinks.vel), axis=0) + np.sum(sinks.spin, axis=0)
+    etherm = float(np.sum(m * e_therm_specific))
+    return dict(mass=mass, e_kin=ekin, e_therm=etherm, e_pot=float(e_pot), e_tot=ekin + etherm + float(e_pot),
+                px=p[0], py=p[1], pz=p[2], lx=L[0], ly=L[1], lz=L[2])
+
+
+class DiagnosticsWriter:
+    """Appends rows to DIR/diagnostics.csv; on resume truncates rows past the checkpoint step."""
+
+    def __init__(self, path: str, resume_step: int | None = None):
+        self.path = path
+        if resume_step is None or not os.path.exists(path):
+            with open(path, "w") as f:
+                f.write(",".join(COLUMNS) + "\n")
+        else:
+            with open(path) as f:
+                lines = f.readlines()
+            keep = [lines[0]]
+            for ln in lines[1:]:
+                if not ln.endswith("\n"):
+                    break  # a torn last line from a killed process
+                try:
+                    s = int(ln.split(",", 1)[0])
+                except ValueError:
+                    break
+                if s > resume_step:
+                    break
+                keep.append(ln)
+            tmp = path + ".tmp"
+            with open(tmp, "w") as f:
+                f.writelines(keep)
+            os.replace(tmp, path)
+        self._f = open(path, "a")
+
+    def write(self, row: dict) -> None:
+        vals = []
+        for c in COLUMNS:
+            v = row.get(c, "")
+            if isinstance(v, (int, np.integer)):
+                vals.append(str(int(v)))
+            elif isinstance(v, (float, np.floating)):
+                vals.append(repr(float(v)))
+            else:
+                vals.append(str(v))
+        self._f.write(",".join(vals) + "\n")
+
+    def flush(self) -> None:
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            self._f.close()
+
+
+def read_diagnostics(path: str) -> dict:
+    """Read diagnostics.csv into a dict of numpy arrays, one per column."""
+    import csv
+    with open(path) as f:
+        rows = list(csv.reader(f))
+    head = rows[0]
+    data = np.array([[float(x) if x != "" else np.nan for x in r] for r in rows[1:] if len(r) == len(head)])
+    if data.size == 0:
+        return {h: np.array([]) for h in head}
+    return {h: data[:, i] for i, h in enumerate(head)}
