@@ -1,0 +1,118 @@
+"""Command-line interface (Typer app ``sphsim``); see INTERFACE.md for the contract.
+
+Bad input (config, options, files) exits with code 2 and a one-paragraph message naming the
+key or file and the fix; no Python traceback.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from typing import List, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="sphsim: smoothed particle hydrodynamics for astrophysical gas dynamics.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: gravity, step, tradeoff.")
+app.add_typer(bench_app, name="bench")
+
+
+def fail(msg: str, code: int = 2):
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+@app.command()
+def run(config: str = typer.Argument(..., help="scenario YAML file, e.g. configs/protostar.yaml"),
+        out: Optional[str] = typer.Option(None, "--out", help="run directory (default runs/<config stem>)"),
+        set_: Optional[List[str]] = typer.Option(None, "--set", help="override KEY=VALUE (dotted keys, YAML values)"),
+        resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
+        overwrite: bool = typer.Option(False, "--overwrite", help="replace a run already in --out"),
+        max_steps: Optional[int] = typer.Option(None, "--max-steps", help="bound on the total number of steps"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress bar or log lines")):
+    """Run a scenario."""
+    from sphsim.config import ConfigError, load_config
+    if max_steps is not None and max_steps < 0:
+        fail("--max-steps must be >= 0")
+    try:
+        cfg = load_config(config, set_)
+        outdir = out or os.path.join("runs", os.path.splitext(os.path.basename(config))[0])
+        from sphsim.simulation import Simulation
+        sim = Simulation(cfg, outdir, resume=resume, overwrite=overwrite, max_steps=max_steps,
+                         progress=not quiet and sys.stderr.isatty(), log_stdout=not quiet)
+    except ConfigError as e:
+        fail(str(e))
+    res = sim.run()
+    if res.exit_code == 3:
+        typer.echo(f"error: {res.message}", err=True)
+    raise typer.Exit(res.exit_code)
+
+
+@app.command("config")
+def config_cmd(config: str = typer.Argument(..., help="scenario YAML file"),
+               set_: Optional[List[str]] = typer.Option(None, "--set", help="override KEY=VALUE"),
+               explain: bool = typer.Option(False, "--explain", help="list every key with its default and description")):
+    """Print the fully resolved config (all defaults filled in) as YAML."""
+    from sphsim.config import ConfigError, describe_keys, dump_yaml, load_config
+    try:
+        cfg = load_config(config, set_)
+    except ConfigError as e:
+        fail(str(e))
+    typer.echo(dump_yaml(cfg), nl=False)
+    if explain:
+        typer.echo("\n# keys: default -- description")
+        for k, d, desc in describe_keys():
+            typer.echo(f"# {k}: {d!r} -- {desc}" if d is not None or "." in k else f"# {k} -- {desc}")
+
+
+@app.command()
+def scenarios():
+    """List the built-in scenarios, one line each: name  description."""
+    from sphsim.scenarios.base import all_scenarios
+    sc = all_scenarios()
+    w = max(len(n) for n in sc)
+    for name, s in sc.items():
+        keys = ", ".join(s.params.model_fields)
+        typer.echo(f"{name:<{w}}  {s.description} [keys: {keys}]")
+
+
+def _register_optional():
+    """Commands whose modules land with their own issues (render/movie/plot, sweep, bench)."""
+    try:
+        from sphsim.render.commands import movie_cmd, plot_cmd, render_cmd
+        app.command("render", help="Render snapshots to PNG frames (projection, slice, particles).")(render_cmd)
+        app.command("movie", help="Render missing frames, then encode an H.264 MP4.")(movie_cmd)
+        app.command("plot", help="PNG plots of diagnostics.csv (or a sweep's summary.csv).")(plot_cmd)
+    except ImportError:
+        pass
+    try:
+        from sphsim.sweep import sweep_cmd
+        app.command("sweep", help="Parameter sweep on a Dask cluster.")(sweep_cmd)
+    except ImportError:
+        pass
+    try:
+        from sphsim import bench
+        for name in ("gravity", "step", "tradeoff"):
+            fn = getattr(bench, f"{name}_cmd", None)
+            if fn is not None:
+                bench_app.command(name)(fn)
+        sub = getattr(bench, "bench_app", None)
+        if sub is not None:
+            for ci in sub.registered_commands:
+                bench_app.registered_commands.append(ci)
+    except ImportError:
+        pass
+
+
+_register_optional()
+
+
+def main():
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

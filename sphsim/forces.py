@@ -1,0 +1,205 @@
+"""Force evaluation: wires the physics modules the config enables (and only those).
+
+    tree build -> [density, h, grad-h]  -> EOS -> [hydro forces]   (physics.hydro.enabled)
+               -> [tree or direct gravity, sinks <-> gas]          (physics.gravity.enabled)
+               -> [external potential]                            (physics.external_potential)
+
+A disabled module is never imported nor called: with gravity off there is no tree walk, with
+hydro off no density loop (the tree is then built only if gravity needs it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sphsim.state import ParticleState, SinkState
+
+
+@dataclass
+class ForceStats:
+    """Wall time per phase of the last evaluation(s), for `sphsim bench step`."""
+    seconds: dict = field(default_factory=dict)
+    calls: dict = field(default_factory=dict)
+
+    def add(self, phase, dt):
+        self.seconds[phase] = self.seconds.get(phase, 0.0) + dt
+        self.calls[phase] = self.calls.get(phase, 0) + 1
+
+
+class ForceCalculator:
+    def __init__(self, cfg: dict, G: float, box: np.ndarray):
+        ph = cfg["physics"]
+        self.ndim = int(cfg["dimensions"])
+        self.G = float(G)
+        self.box = np.asarray(box, dtype=np.float64)
+        self.gravity = ph["gravity"]["enabled"]
+        self.hydro = ph["hydro"]["enabled"]
+        self.gcfg = ph["gravity"]
+        self.hcfg = ph["hydro"]
+        self.ecfg = ph["eos"]
+        self.vcfg = ph["viscosity"]
+        self.ext = ph["external_potential"]
+        self.stats = ForceStats()
+        self.calls = {"gravity": 0, "hydro": 0, "density": 0, "tree": 0, "external": 0}
+        if self.hydro:
+            from sphsim.physics import eos, kernels
+            self.kid = kernels.KERNELS[self.hcfg["kernel"]]
+            self.eos_id = eos.EOS_TYPES[self.ecfg["type"]]
+        if self.ext is not None:
+            from sphsim.physics import potentials
+            self.ext_id = potentials.POTENTIALS[self.ext["type"]]
+            self.ext_params = potentials.pack_params(self.ext)
+        self.pot_ext = None
+
+    # ------------------------------------------------------------------------------
+    def active_modules(self) -> list[str]:
+        mods = []
+        if self.gravity:
+            mods.append(f"gravity ({self.gcfg['method']}, theta={self.gcfg['theta']}, "
+                        f"multipole={self.gcfg['multipole']}, softening={self.gcfg['softening']})")
+        if self.hydro:
+            mods.append(f"hydro ({self.hcfg['kernel']}, {self.hcfg['n_neighbours']:g} neighbours, "
+                        f"{self.hcfg['smoothing']} h, eos {self.ecfg['type']})")
+        if self.ext is not None:
+            mods.append(f"external potential ({self.ext['type']})")
+        return mods
+
+    def softening(self, gas: ParticleState) -> np.ndarray:
+        eps = np.full(gas.n, float(self.gcfg["softening"]))
+        if self.gcfg["adaptive_softening"] and self.hydro:
+            # the spline softening reaches Newtonian at 2.8 eps: match it to the SPH support radius
+            eps = np.maximum(eps, gas.h / 2.8)
+        return eps
+
+    def eos(self, gas: ParticleState) -> None:
+        from sphsim.physics import eos
+        e = self.ecfg
+        gas.P, gas.cs = eos.compute_eos(gas.rho, gas.u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
+
+    def thermal_specific(self, gas: ParticleState) -> np.ndarray:
+        """Specific thermal energy used in diagnostics (u for adiabatic gas)."""
+        if not self.hydro:
+            return np.zeros(gas.n)
+        if self.ecfg["type"] == "adiabatic":
+            return gas.u
+        from sphsim.physics import eos
+        e = self.ecfg
+        return eos.thermal_energy_u(gas.rho, gas.u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
+
+    # ------------------------------------------------------------------------------
+    def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None) -> None:
+        """Fill gas.acc, gas.dudt, gas.pot (+ rho, h, P, cs, omega, vsig, divv) and sinks.acc/pot.
+
+        ``vel`` and ``u`` are the predicted velocities and energies at the force time
+        (defaults: the stored ones)."""
+        import time as _t
+        vel = gas.vel if vel is None else vel
+        u = gas.u if u is None else u
+        n = gas.n
+        acc = np.zeros((n, 3))
+        gas.dudt = np.zeros(n)
+        pot = np.zeros(n)
+        if sinks.n:
+            sinks.acc = np.zeros((sinks.n, 3))
+            sinks.pot = np.zeros(sinks.n)
+        tree = None
+        need_tree = self.hydro or (self.gravity and self.gcfg["method"] == "tree")
+        if need_tree:
+            from sphsim.physics import tree as T
+            t0 = _t.perf_counter()
+            tree = T.build_tree(gas.pos, gas.mass, self.ndim, leaf_size=int(self.gcfg["leaf_size"]),
+                                hsml=gas.h if self.hydro else None)
+            self.stats.add("tree", _t.perf_counter() - t0)
+            self.calls["tree"] += 1
+        if self.hydro:
+            from sphsim.physics import density, hydro
+            from sphsim.physics import tree as T
+            t0 = _t.perf_counter()
+            h, rho, omega, nn = density.compute_density(
+                tree, gas.pos, gas.mass, gas.h, self.ndim, self.kid, float(self.hcfg["n_neighbours"]), self.box,
+                adaptive=self.hcfg["smoothing"] == "adaptive", tol=float(self.hcfg["h_tolerance"]))
+            gas.h, gas.rho, gas.omega = h, rho, omega
+            T.tree_set_hmax(tree, gas.h)
+            self.stats.add("density", _t.perf_counter() - t0)
+            self.calls["density"] += 1
+            e = self.ecfg
+            from sphsim.physics import eos
+            t0 = _t.perf_counter()
+            gas.P, gas.cs = eos.compute_eos(gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
+            v = self.vcfg
+            a_h, dudt, vsig, divv, curlv = hydro.hydro_forces(
+                tree, gas.pos, vel, gas.mass, gas.h, gas.rho, gas.P, gas.cs, gas.omega, gas.alpha,
+                self.ndim, self.kid, self.box, visc_form=0 if v["form"] == "signal" else 1, beta=float(v["beta"]),
+                balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u)
+            acc += a_h
+            gas.dudt = dudt if e["type"] == "adiabatic" else np.zeros(n)
+            gas.vsig, gas.divv = vsig, divv
+            self._curlv = curlv
+            self.stats.add("hydro", _t.perf_counter() - t0)
+            self.calls["hydro"] += 1
+        if self.gravity:
+            from sphsim.physics import gravity as Gm
+            t0 = _t.perf_counter()
+            eps = self.softening(gas)
+            g = self.gcfg
+            if g["method"] == "tree":
+                a_g, p_g = Gm.gravity_tree(tree, gas.pos, gas.mass, eps, self.G, float(g["theta"]),
+                                           multipole=int(g["multipole"]))
+            else:
+                a_g, p_g = Gm.gravity_direct(gas.pos, gas.mass, eps, self.G)
+            acc += a_g
+            pot += p_g
+            if sinks.n:
+                self._sink_gravity(gas, sinks, eps, tree, acc, pot, Gm)
+            self.stats.add("gravity", _t.perf_counter() - t0)
+            self.calls["gravity"] += 1
+        self.pot_ext = None
+        if self.ext is not None:
+            from sphsim.physics import potentials
+            t0 = _t.perf_counter()
+            a_e, p_e = potentials.external_acceleration(self.ext_id, self.ext_params, gas.pos, self.G)
+            acc += a_e
+            self.pot_ext = p_e
+            if sinks.n:
+                a_s, p_s = potentials.external_acceleration(self.ext_id, self.ext_params, sinks.pos, self.G)
+                sinks.acc += a_s
+                self.pot_ext_sinks = p_s
+            self.stats.add("external", _t.perf_counter() - t0)
+            self.calls["external"] += 1
+        if self.ndim == 2:
+            acc[:, 2] = 0.0
+        gas.acc = acc
+        gas.pot = pot
+
+    def _sink_gravity(self, gas, sinks, eps, tree, acc, pot, Gm):
+        """Sinks feel the gas (tree walk at sink positions) and everything feels the sinks (direct)."""
+        g = self.gcfg
+        seps = sinks.racc.copy()  # a sink is softened with its accretion radius
+        if g["method"] == "tree":
+            a_s, p_s = Gm.gravity_tree_at(tree, gas.pos, gas.mass, eps, sinks.pos, seps, self.G, float(g["theta"]),
+                                          multipole=int(g["multipole"]))
+        else:
+            a_s, p_s = Gm.gravity_direct_at(gas.pos, gas.mass, eps, sinks.pos, seps, self.G)
+        sinks.acc += a_s
+        sinks.pot += p_s
+        a_g, p_g = Gm.gravity_direct_at(sinks.pos, sinks.mass, seps, gas.pos, eps, self.G)
+        acc += a_g
+        pot += p_g
+        if sinks.n > 1:
+            a_ss, p_ss = Gm.gravity_direct(sinks.pos, sinks.mass, seps, self.G)
+            sinks.acc += a_ss
+            sinks.pot += p_ss
+
+    def potential_energy(self, gas: ParticleState, sinks: SinkState) -> float:
+        """E_pot = 1/2 sum m_i phi_i (self-gravity, pairs counted twice) + sum m_i phi_ext,i."""
+        e = 0.0
+        if self.gravity:
+            e = 0.5 * float(np.sum(gas.mass * gas.pot))
+            if sinks.n:
+                e += 0.5 * float(np.sum(sinks.mass * sinks.pot))
+        if self.pot_ext is not None:
+            e += float(np.sum(gas.mass * self.pot_ext))
+            if sinks.n:
+                e += float(np.sum(sinks.mass * self.pot_ext_sinks))
+        return e

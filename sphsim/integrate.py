@@ -1,0 +1,85 @@
+"""Time integration: kick-drift-kick leapfrog and the time-step criteria.
+
+KDK leapfrog (e.g. Springel 2005, sec. 5; Price 2012, eq. 73-75) with predicted velocities
+and energies at the force time:
+
+    v^{n+1/2} = v^n + dt/2 a^n,          u^{n+1/2} = u^n + dt/2 (du/dt)^n
+    x^{n+1}   = x^n + dt v^{n+1/2}
+    v* = v^{n+1/2} + dt/2 a^n  (prediction used by viscosity), forces at x^{n+1}
+    v^{n+1}   = v^{n+1/2} + dt/2 a^{n+1},  u^{n+1} = u^{n+1/2} + dt/2 (du/dt)^{n+1}
+
+Step criteria per particle (global step = minimum):
+    Courant      dt_C = C (H/2) / v_sig            (Monaghan 1997; H/2 = h for the M4 kernel)
+    acceleration dt_a = sqrt(eta_a L / |a|),  L = H/2 for gas with hydro, else the softening
+    energy       dt_u = 0.3 u / |du/dt|  where du/dt < 0  (keeps u positive)
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(cache=True, parallel=True)
+def _particle_dt(h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic):
+    n = h.shape[0]
+    out = np.empty(n)
+    for i in prange(n):
+        dt = np.inf
+        if use_hydro:
+            hh = 0.5 * h[i]
+            if vsig[i] > 0.0:
+                dt = min(dt, courant * hh / vsig[i])
+            L = max(hh, 1e-300)
+        else:
+            L = soft[i]
+        a2 = acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2]
+        if a2 > 0.0:
+            dt = min(dt, np.sqrt(eta * L / np.sqrt(a2)))
+        if adiabatic and dudt[i] < 0.0 and u[i] > 0.0:
+            dt = min(dt, 0.3 * u[i] / (-dudt[i]))
+        out[i] = dt
+    return out
+
+
+def particle_timesteps(gas, courant, eta, soft, use_hydro, adiabatic):
+    """Per-particle step from the Courant, acceleration and energy criteria (array of length N)."""
+    return _particle_dt(gas.h, gas.vsig, gas.acc, gas.u, gas.dudt, soft, float(courant), float(eta),
+                        bool(use_hydro), bool(adiabatic))
+
+
+def sink_timesteps(sinks, eta):
+    """Acceleration criterion for sinks, with their accretion radius as the length."""
+    if sinks.n == 0:
+        return np.array([np.inf])
+    a = np.sqrt(np.sum(sinks.acc ** 2, axis=1))
+    with np.errstate(divide="ignore"):
+        return np.where(a > 0, np.sqrt(eta * sinks.racc / np.where(a > 0, a, 1.0)), np.inf)
+
+
+@njit(cache=True, parallel=True)
+def kick(vel, acc, dt, ndim):
+    n = vel.shape[0]
+    for i in prange(n):
+        for d in range(ndim):
+            vel[i, d] += dt * acc[i, d]
+
+
+@njit(cache=True, parallel=True)
+def drift(pos, vel, dt, ndim):
+    n = pos.shape[0]
+    for i in prange(n):
+        for d in range(ndim):
+            pos[i, d] += dt * vel[i, d]
+
+
+@njit(cache=True, parallel=True)
+def wrap_periodic(pos, box):
+    """Map positions into [-L/2, L/2) on periodic axes (box[d] > 0)."""
+    n = pos.shape[0]
+    for i in prange(n):
+        for d in range(3):
+            L = box[d]
+            if L > 0.0:
+                x = pos[i, d] + 0.5 * L
+                x = x - L * np.floor(x / L)
+                pos[i, d] = x - 0.5 * L

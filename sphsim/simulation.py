@@ -1,0 +1,465 @@
+"""The step loop: owns the state, the output cadence, checkpoints and the stop conditions.
+
+One way through: the resolved config builds the initial conditions (or a checkpoint restores
+them), the :class:`~sphsim.forces.ForceCalculator` evaluates only the physics the config
+enables, :mod:`sphsim.integrate` advances the state with a KDK leapfrog, and snapshots,
+checkpoints and diagnostics are written at the edges.
+
+Exit codes (INTERFACE.md): 0 done (t_end or --max-steps), 3 unphysical (after a checkpoint),
+130 interrupted (after a checkpoint).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import sys
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+import yaml
+
+from sphsim import integrate
+from sphsim.config import ConfigError, dump_yaml, physics_hash, resume_mismatch
+from sphsim.forces import ForceCalculator
+from sphsim.io import checkpoint as ckpt
+from sphsim.io.diagnostics import DiagnosticsWriter, conserved
+from sphsim.io.snapshot import SnapshotError, write_snapshot
+from sphsim.state import ParticleState, SinkState
+from sphsim.units import make_units
+
+
+class Unphysical(Exception):
+    """The state became unphysical (NaN/inf, negative density or energy, dt < dt_min)."""
+
+
+def _rng_state(rng: np.random.Generator):
+    return rng.bit_generator.state
+
+
+@dataclass
+class RunResult:
+    exit_code: int
+    message: str
+    steps: int
+    time: float
+
+
+class Simulation:
+    def __init__(self, cfg: dict, outdir: str, resume: bool = False, overwrite: bool = False,
+                 max_steps: int | None = None, progress: bool = False, log_stdout: bool = True):
+        self.cfg = cfg
+        self.outdir = outdir
+        self.max_steps = max_steps
+        self.progress = progress
+        self.log_stdout = log_stdout
+        self.units = make_units(cfg["units"])
+        self.G = self.units.G
+        self.ndim = int(cfg["dimensions"])
+        self.snap_dir = os.path.join(outdir, "snapshots")
+        self.ckpt_dir = os.path.join(outdir, "checkpoints")
+        self.config_yaml = dump_yaml(cfg)
+        self.phash = physics_hash(cfg)
+        self._interrupted = False
+        self.adiabatic = cfg["physics"]["eos"]["type"] == "adiabatic"
+        self.hydro = cfg["physics"]["hydro"]["enabled"]
+        self.sinks_on = cfg["physics"]["sinks"]["enabled"]
+        self.tdep_alpha = cfg["physics"]["viscosity"]["time_dependent"]
+        self._prepare_dir(resume, overwrite)
+        self._logf = open(os.path.join(outdir, "log.txt"), "a")
+        if resume:
+            self._restore()
+        else:
+            self._initialise()
+        self.forces = ForceCalculator(cfg, self.G, self.box)
+        self.sink_model = None
+        if self.sinks_on:
+            from sphsim.physics import sinks as S
+            self.sink_model = S.SinkModel(cfg["physics"]["sinks"], self.G, self.ndim)
+
+    # ------------------------------------------------------------------ setup
+    def log(self, msg: str) -> None:
+        self._logf.write(msg + "\n")
+        self._logf.flush()
+        if self.log_stdout:
+            print(msg, file=sys.stderr if self.progress else sys.stdout, flush=True)
+
+    def _prepare_dir(self, resume: bool, overwrite: bool) -> None:
+        d = self.outdir
+        holds_run = os.path.exists(os.path.join(d, "config.yaml")) or os.path.isdir(os.path.join(d, "snapshots"))
+        if resume:
+            if not os.path.exists(os.path.join(d, "config.yaml")):
+                raise ConfigError(f"--resume: '{d}' holds no run (no config.yaml); start it without --resume")
+            with open(os.path.join(d, "config.yaml")) as f:
+                old = yaml.safe_load(f)
+            key = resume_mismatch(old, self.cfg)
+            if key is not None:
+                raise ConfigError(f"--resume: key '{key}' differs from the run in '{d}' "
+                                  f"(was {self._get(old, key)!r}, now {self._get(self.cfg, key)!r}); only time.t_end "
+                                  f"and output.* may change on resume. Use the run's config, or a new --out DIR.")
+            if ckpt.latest_checkpoint(self.ckpt_dir) is None:
+                raise ConfigError(f"--resume: '{self.ckpt_dir}' holds no checkpoint to continue from; "
+                                  f"rerun with --overwrite to start again")
+        elif holds_run:
+            if not overwrite:
+                raise ConfigError(f"output directory '{d}' already holds a run; use --resume to continue it, "
+                                  f"--overwrite to replace it, or --out to choose another directory")
+            for sub in ("snapshots", "checkpoints", "frames"):
+                shutil.rmtree(os.path.join(d, sub), ignore_errors=True)
+            for fn in ("diagnostics.csv", "log.txt", "config.yaml"):
+                if os.path.exists(os.path.join(d, fn)):
+                    os.remove(os.path.join(d, fn))
+        os.makedirs(self.snap_dir, exist_ok=True)
+        os.makedirs(self.ckpt_dir, exist_ok=True)
+        tmp = self.outdir + "/config.yaml.tmp"
+        with open(tmp, "w") as f:
+            f.write(self.config_yaml)
+        os.replace(tmp, os.path.join(d, "config.yaml"))
+
+    @staticmethod
+    def _get(d, key):
+        for p in key.split("."):
+            if not isinstance(d, dict):
+                return None
+            d = d.get(p)
+        return d
+
+    def _box(self, ic_box) -> np.ndarray:
+        dom = self.cfg["domain"]
+        if not dom["periodic"]:
+            return np.zeros(3)
+        b = dom["box_size"] or ic_box
+        if b is None:
+            raise ConfigError("domain.periodic is true but no box size is known: set domain.box_size: [Lx, Ly, Lz]")
+        b = np.array(b, dtype=np.float64)
+        if self.ndim == 2:
+            b[2] = 0.0
+        return b
+
+    def _initialise(self) -> None:
+        from sphsim.scenarios.base import ScenarioContext, get_scenario
+        cfg = self.cfg
+        ic_cfg = cfg["initial_conditions"]
+        self.rng = np.random.default_rng(int(ic_cfg.get("seed", 1)))
+        ctx = ScenarioContext(ndim=self.ndim, units=self.units, G=self.G, rng=self.rng,
+                              physics=cfg["physics"], domain=cfg["domain"])
+        if cfg["scenario"] == "file":
+            from sphsim.scenarios.file import Params, generate
+        else:
+            sc = get_scenario(cfg["scenario"])
+            Params, generate = sc.params, sc.generate
+        try:
+            ic = generate(Params.model_validate(ic_cfg), ctx)
+        except SnapshotError as e:
+            raise ConfigError(f"initial_conditions.path: {e}")
+        except ValueError as e:
+            raise ConfigError(f"initial_conditions ({cfg['scenario']}): {e}")
+        self.gas = ic.gas
+        self.sinks = ic.sinks if ic.sinks is not None else SinkState.empty(0)
+        self.box = self._box(ic.box_size)
+        if self.ndim == 2:
+            self.gas.pos[:, 2] = 0.0
+            self.gas.vel[:, 2] = 0.0
+        self.gas.alpha[:] = cfg["physics"]["viscosity"]["alpha"]
+        h_fixed = cfg["physics"]["hydro"]["h_fixed"]
+        if h_fixed is not None:
+            self.gas.h[:] = h_fixed
+        if np.any(self.box > 0):
+            integrate.wrap_periodic(self.gas.pos, self.box)
+        self.t = float(ic.time)
+        self.t_start = self.t
+        self.step = 0
+        self.snap_index = 0
+        self.dt_last = 0.0
+        self.next_id = int(max(self.gas.ids.max(initial=0), self.sinks.ids.max(initial=0))) + 1
+        self.e0 = None
+        self.wall_before = 0.0
+        self.updates = 0
+        self.resumed = False
+
+    def _restore(self) -> None:
+        path = ckpt.latest_checkpoint(self.ckpt_dir)
+        ckpt.remove_stale_tmp(self.ckpt_dir, self.snap_dir)
+        try:
+            gas, sinks, sc, _ = ckpt.read_checkpoint(path)
+        except (OSError, KeyError, ValueError) as e:
+            raise ConfigError(f"--resume: checkpoint '{path}' cannot be read ({e}); rerun with --overwrite")
+        self.gas, self.sinks = gas, sinks
+        self.t, self.t_start, self.step = sc["t"], sc["t_start"], sc["step"]
+        self.snap_index, self.dt_last, self.next_id = sc["snap_index"], sc["dt_last"], sc["next_id"]
+        self.e0, self.wall_before, self.updates = sc["e0"], sc["wall"], sc.get("updates", 0)
+        self.box = np.array(sc["box"])
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = sc["rng"]
+        self.resumed = True
+
+    # ------------------------------------------------------------------ outputs
+    def snapshot_time(self, k: int) -> float:
+        return self.t_start + k * float(self.cfg["output"]["snapshot_dt"])
+
+    def write_snapshot(self, index: int) -> str:
+        path = os.path.join(self.snap_dir, f"snapshot_{index:04d}.hdf5")
+        extra = self.cfg["output"]["extra_fields"]
+        gas = self.gas
+        if "Potential" in extra and self.forces.pot_ext is not None:
+            gas = gas.copy()
+            gas.pot = gas.pot + self.forces.pot_ext
+        write_snapshot(path, self.t, gas, self.sinks, self.units, self.ndim, self.cfg["scenario"],
+                       self.cfg["physics"]["hydro"]["kernel"], self.config_yaml,
+                       box_size=float(self.box[0]) if self.box[0] > 0 else 0.0, extra_fields=extra)
+        return path
+
+    def write_checkpoint(self) -> str:
+        sc = dict(t=self.t, t_start=self.t_start, step=self.step, snap_index=self.snap_index,
+                  dt_last=self.dt_last, next_id=self.next_id, e0=self.e0, wall=self.wall(),
+                  updates=self.updates, box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
+        self.diag.flush()
+        p = ckpt.write_checkpoint(self.ckpt_dir, self.step, self.gas, self.sinks, sc, self.config_yaml)
+        self._last_ckpt_wall = _time.perf_counter()
+        return p
+
+    def wall(self) -> float:
+        return self.wall_before + (_time.perf_counter() - self._wall0)
+
+    def diagnostics_row(self, dt: float) -> dict:
+        eth = self.forces.thermal_specific(self.gas)
+        epot = self.forces.potential_energy(self.gas, self.sinks)
+        c = conserved(self.gas, self.sinks, eth, epot)
+        if self.e0 is None:
+            self.e0 = c["e_tot"]
+        err = abs(c["e_tot"] - self.e0) / abs(self.e0) if self.e0 != 0 else abs(c["e_tot"])
+        row = dict(step=self.step, time=self.t, dt=dt, n_gas=self.gas.n, n_sink=self.sinks.n, wall_s=self.wall(),
+                   energy_error=err, n_active=self.gas.n,
+                   rho_max=float(self.gas.rho.max()) if self.gas.n else 0.0,
+                   h_min=float(self.gas.h.min()) if self.gas.n else 0.0)
+        row.update(c)
+        return row
+
+    # ------------------------------------------------------------------ checks
+    def check_physical(self) -> None:
+        g = self.gas
+        for name, arr in (("position", g.pos), ("velocity", g.vel), ("acceleration", g.acc),
+                          ("internal energy", g.u), ("density", g.rho), ("smoothing length", g.h)):
+            bad = ~np.isfinite(arr if arr.ndim == 1 else arr.sum(axis=1))
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise Unphysical(f"non-finite {name} of particle id {int(g.ids[i])} at step {self.step}, "
+                                 f"t = {self.t:.6g}. Try a smaller integrator.courant, a larger "
+                                 f"physics.gravity.softening, or check the initial conditions.")
+        if self.hydro:
+            if np.any(g.rho <= 0):
+                i = int(np.argmax(g.rho <= 0))
+                raise Unphysical(f"non-positive density {g.rho[i]:.3g} of particle id {int(g.ids[i])} at step "
+                                 f"{self.step}, t = {self.t:.6g}. Check physics.hydro settings.")
+            if self.adiabatic and np.any(g.u < 0):
+                i = int(np.argmax(g.u < 0))
+                raise Unphysical(f"negative internal energy {g.u[i]:.3g} of particle id {int(g.ids[i])} at step "
+                                 f"{self.step}, t = {self.t:.6g}. Try a smaller integrator.courant or more "
+                                 f"viscosity (physics.viscosity.alpha).")
+
+    # ------------------------------------------------------------------ stepping
+    def compute_forces(self, vel=None, u=None) -> None:
+        self.forces.compute(self.gas, self.sinks, vel=vel, u=u)
+
+    def choose_dt(self) -> float:
+        ic = self.cfg["integrator"]
+        soft = self.forces.softening(self.gas) if self.forces.gravity else np.full(self.gas.n, 1.0)
+        dts = integrate.particle_timesteps(self.gas, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic)
+        dt = float(dts.min()) if self.gas.n else np.inf
+        self._dt_argmin = int(np.argmin(dts)) if self.gas.n else -1
+        if self.sinks.n:
+            dt = min(dt, float(integrate.sink_timesteps(self.sinks, ic["eta_accel"]).min()))
+        dt_max = ic["dt_max"] or float(self.cfg["output"]["snapshot_dt"])
+        dt = min(dt, dt_max)
+        if dt < ic["dt_min"]:
+            i = self._dt_argmin
+            pid = int(self.gas.ids[i]) if i >= 0 else -1
+            raise Unphysical(f"time step {dt:.3g} fell below integrator.dt_min = {ic['dt_min']:.3g} at step {self.step}, "
+                             f"t = {self.t:.6g}, set by particle id {pid} (h = {self.gas.h[i]:.3g}, "
+                             f"rho = {self.gas.rho[i]:.3g}). Enable sinks (physics.sinks.enabled) for collapsing "
+                             f"gas, increase physics.gravity.softening, or lower integrator.dt_min.")
+        return dt
+
+    def do_step(self, dt: float) -> None:
+        g, nd = self.gas, self.ndim
+        integrate.kick(g.vel, g.acc, 0.5 * dt, nd)
+        if self.adiabatic and self.hydro:
+            g.u += 0.5 * dt * g.dudt
+        if self.sinks.n:
+            integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt, nd)
+        integrate.drift(g.pos, g.vel, dt, nd)
+        if self.sinks.n:
+            integrate.drift(self.sinks.pos, self.sinks.vel, dt, nd)
+        if np.any(self.box > 0):
+            integrate.wrap_periodic(g.pos, self.box)
+        vpred = g.vel + 0.5 * dt * g.acc
+        upred = g.u + 0.5 * dt * g.dudt if (self.adiabatic and self.hydro) else g.u
+        if self.adiabatic and self.hydro:
+            upred = np.maximum(upred, 0.0)
+        self.compute_forces(vel=vpred, u=upred)
+        integrate.kick(g.vel, g.acc, 0.5 * dt, nd)
+        if self.adiabatic and self.hydro:
+            g.u += 0.5 * dt * g.dudt
+        if self.sinks.n:
+            integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt, nd)
+        if self.hydro and self.tdep_alpha:
+            from sphsim.physics import hydro
+            v = self.cfg["physics"]["viscosity"]
+            g.alpha = hydro.update_alpha(g.alpha, g.divv, g.h, g.cs, dt, v["alpha_min"], v["alpha_max"])
+        self.t += dt
+        self.step += 1
+        self.dt_last = dt
+        self.updates += g.n
+        if self.sink_model is not None:
+            self.gas, self.sinks, self.next_id, changed = self.sink_model.apply(
+                self.gas, self.sinks, self.next_id, self.forces, self.box)
+            if changed:
+                self.compute_forces()
+
+    # ------------------------------------------------------------------ main loop
+    def _on_sigint(self, signum, frame):
+        if self._interrupted:
+            raise KeyboardInterrupt
+        self._interrupted = True
+
+    def run(self) -> RunResult:
+        cfg = self.cfg
+        self._wall0 = _time.perf_counter()
+        self._last_ckpt_wall = self._wall0
+        t_end = float(cfg["time"]["t_end"])
+        ck_wall = float(cfg["output"]["checkpoint_wall_s"])
+        self.diag = DiagnosticsWriter(os.path.join(self.outdir, "diagnostics.csv"),
+                                      resume_step=self.step if self.resumed else None)
+        old_handler = None
+        try:
+            old_handler = signal.signal(signal.SIGINT, self._on_sigint)
+        except ValueError:
+            pass  # not in the main thread (e.g. a Dask worker)
+        try:
+            return self._loop(t_end, ck_wall)
+        finally:
+            if old_handler is not None:
+                signal.signal(signal.SIGINT, old_handler)
+            self.diag.close()
+            self._logf.close()
+
+    def _loop(self, t_end: float, ck_wall: float) -> RunResult:
+        mods = self.forces.active_modules() + (["sinks"] if self.sinks_on else [])
+        self.log(f"sphsim: scenario {self.cfg['scenario']}, {self.gas.n} gas particles, {self.sinks.n} sinks, "
+                 f"{self.ndim}D, units {self.units.length}/{self.units.mass}/{self.units.time}, G = {self.G:.6g}")
+        self.log("active modules: " + (", ".join(mods) if mods else "none (ballistic drift)"))
+        if self.forces.gravity and self.cfg["physics"]["gravity"]["method"] == "tree":
+            from sphsim.physics.gravity import theta_warning
+            w = theta_warning(float(self.cfg["physics"]["gravity"]["theta"]))
+            if w:
+                self.log("warning: " + w)
+        if not self.resumed:
+            self.compute_forces()
+            self.check_physical_or_stop()
+            self.write_snapshot(0)
+            self.snap_index = 1
+            self.diag.write(self.diagnostics_row(0.0))
+        else:
+            self.log(f"resumed from step {self.step}, t = {self.t:.6g}")
+            self.compute_forces_if_needed()
+        prog = self._progress(t_end)
+        code, msg = 0, ""
+        try:
+            while True:
+                if self.max_steps is not None and self.step >= self.max_steps:
+                    msg = f"stopped at --max-steps {self.max_steps} (t = {self.t:.6g})"
+                    self._final_snapshot_if_needed()
+                    break
+                if self.t >= t_end * (1 - 1e-12):
+                    msg = f"reached t_end = {t_end:g} after {self.step} steps"
+                    self._final_snapshot_if_needed()
+                    break
+                if self._interrupted:
+                    code, msg = 130, f"interrupted at step {self.step}, t = {self.t:.6g}; resume with --resume"
+                    break
+                t_next = min(self.snapshot_time(self.snap_index), t_end)
+                dt = self.choose_dt()
+                if self.t + dt >= t_next - 1e-12 * max(abs(t_next), 1.0):
+                    dt = t_next - self.t
+                    land = True
+                else:
+                    land = False
+                self.do_step(dt)
+                if land:
+                    self.t = t_next
+                self.check_physical_or_stop()
+                self.diag.write(self.diagnostics_row(dt))
+                if land and abs(self.t - self.snapshot_time(self.snap_index)) <= 1e-12 * max(abs(self.t), 1.0):
+                    self.write_snapshot(self.snap_index)
+                    self.snap_index += 1
+                if _time.perf_counter() - self._last_ckpt_wall > ck_wall:
+                    self.write_checkpoint()
+                if prog is not None:
+                    prog.update(self._task, completed=min(self.t - self.t_start, t_end - self.t_start),
+                                description=self._desc())
+        except Unphysical as e:
+            code, msg = 3, f"unphysical state: {e}"
+        except KeyboardInterrupt:
+            code, msg = 130, f"interrupted at step {self.step}, t = {self.t:.6g}; resume with --resume"
+        finally:
+            if prog is not None:
+                prog.stop()
+        path = self.write_checkpoint()
+        self.log(msg + f"; checkpoint {os.path.relpath(path, self.outdir)}; wall {self.wall():.1f} s")
+        return RunResult(code, msg, self.step, self.t)
+
+    def check_physical_or_stop(self) -> None:
+        self.check_physical()
+
+    def compute_forces_if_needed(self) -> None:
+        # the checkpoint holds the accelerations of the last force evaluation; the potential
+        # energy bookkeeping for the external potential needs recomputing without touching state
+        if self.forces.ext is not None:
+            from sphsim.physics import potentials
+            _, self.forces.pot_ext = potentials.external_acceleration(self.forces.ext_id, self.forces.ext_params,
+                                                                      self.gas.pos, self.G)
+            if self.sinks.n:
+                _, self.forces.pot_ext_sinks = potentials.external_acceleration(
+                    self.forces.ext_id, self.forces.ext_params, self.sinks.pos, self.G)
+
+    def _final_snapshot_if_needed(self) -> None:
+        # the last regular snapshot was written at t_prev = snapshot_time(snap_index - 1);
+        # write one at the final time unless it coincides; the index is not advanced, so a
+        # resumed run overwrites it with the next regular snapshot (same files as one run).
+        if self.snap_index == 0 or abs(self.t - self.snapshot_time(self.snap_index - 1)) > 1e-12 * max(abs(self.t), 1):
+            self.write_snapshot(self.snap_index)
+
+    def _desc(self) -> str:
+        return f"t={self.t:.4g} step {self.step} N={self.gas.n} sinks={self.sinks.n}"
+
+    def _progress(self, t_end):
+        if not self.progress:
+            return None
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        sps = _Rate(self)
+        prog = Progress(TextColumn("{task.description}"), BarColumn(),
+                        TextColumn("{task.completed:.4g}/{task.total:.4g} " + (self.units.time if not self.units.is_code else "")),
+                        TextColumn("[cyan]{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                        transient=False)
+        self._task = prog.add_task(self._desc(), total=t_end - self.t_start, completed=self.t - self.t_start,
+                                   rate="")
+        prog.start()
+        orig_update = prog.update
+
+        def update(task, **kw):
+            kw["rate"] = sps()
+            orig_update(task, **kw)
+        prog.update = update
+        return prog
+
+
+class _Rate:
+    def __init__(self, sim):
+        self.sim = sim
+        self.t0 = _time.perf_counter()
+        self.s0 = sim.step
+
+    def __call__(self):
+        el = _time.perf_counter() - self.t0
+        return f"{(self.sim.step - self.s0) / el:.1f} steps/s" if el > 0 else ""
