@@ -1,0 +1,789 @@
+"""Morton-ordered Barnes-Hut tree (octree in 3D, quadtree in 2D) and neighbour queries.
+
+Build (Barnes & Hut 1986; Warren & Salmon 1993 for the Morton/hashed construction):
+
+1. the bounding cube of the particles is recomputed on every build;
+2. each particle gets a Morton (Z-order) key of ``LEVELS = 21`` levels, ``ndim`` bits per
+   level (63-bit keys in 3D), computed in parallel; particles are sorted by key
+   (stable sort, so ties stay in ascending particle index);
+3. the tree is cut top-down from the sorted keys: a node is the contiguous range of sorted
+   particles sharing a key prefix; a node with ``<= leaf_size`` particles is a leaf
+   (bucket). Chains of single-child cells are collapsed (the node takes the smallest cell
+   that still holds all its particles), so a particle at 1e8 cloud radii does not create
+   a long chain of empty-sibling nodes. When the 21 key levels are exhausted and a node
+   still holds more than ``leaf_size`` distinct points, the keys of that segment are
+   recomputed relative to its own cell and it is sorted again (so arbitrarily large
+   dynamic range is resolved); exact duplicates (zero extent) simply stay in one leaf,
+   and a hard cap ``MAX_DEPTH`` on the total depth guarantees termination;
+4. nodes are stored in depth-first pre-order: the first child of an internal node ``i``
+   is ``i + 1``, ``next[i]`` is the node after its whole subtree, so walks are stackless;
+5. moments (mass, centre of mass, second moments about the centre of mass, traceless
+   quadrupole ``Q_ab = sum m (3 x_a x_b - r^2 delta_ab)``, tight bounding box) are computed
+   for all leaves in parallel, then level by level (deepest first, parallel within a
+   level) with the parallel-axis theorem.
+
+All node quantities refer to particles in *sorted* order; ``order[k]`` is the original
+index of sorted particle ``k``. Positions are (N, 3) float64, 2D runs have z = 0.
+
+Neighbour queries return CSR lists (offsets int64 of length M + 1, idx int64 original
+particle indices, ascending within each query); they are computed in two passes
+(count, fill) over a ``prange`` so results do not depend on the number of threads.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit, prange
+
+LEVELS = 21          # Morton levels per key (21 * 3 = 63 bits)
+MAX_DEPTH = 200      # hard cap on total tree depth (termination guarantee)
+
+
+class Tree(NamedTuple):
+    """Flat tree arrays (node arrays have length ``n_nodes``).
+
+    order   : (N,) int64, sorted slot k holds original particle order[k]
+    spos    : (N, 3) sorted positions;  smass : (N,) sorted masses
+    sh      : (N,) sorted hsml / support radius (zeros if not given)
+    start, count : first sorted particle and number of particles of each node
+    next    : index of the node following the subtree of each node (n_nodes for the end)
+    parent  : parent node (-1 for the root);  depth : node depth
+    leaf    : bool, node is a leaf (bucket);  leaves : indices of leaf nodes
+    centre, half : geometric cell (centre (3) and half side length)
+    bmin, bmax : tight bounding box of the node's particles
+    mass, com  : node mass and centre of mass (geometric box centre if massless)
+    quad    : (n_nodes, 6) traceless quadrupole about com, order xx, yy, zz, xy, xz, yz
+    hmax    : max of ``sh`` over the node's particles (see ``tree_set_hmax``)
+    levels  : list of node-index arrays per depth (for parallel bottom-up passes)
+    ndim    : 2 or 3
+    """
+
+    order: np.ndarray
+    spos: np.ndarray
+    smass: np.ndarray
+    sh: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+    next: np.ndarray
+    parent: np.ndarray
+    depth: np.ndarray
+    leaf: np.ndarray
+    leaves: np.ndarray
+    centre: np.ndarray
+    half: np.ndarray
+    bmin: np.ndarray
+    bmax: np.ndarray
+    mass: np.ndarray
+    com: np.ndarray
+    quad: np.ndarray
+    second: np.ndarray
+    hmax: np.ndarray
+    level_nodes: np.ndarray
+    level_offsets: np.ndarray
+    ndim: int
+
+    @property
+    def n_nodes(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def n(self) -> int:
+        return self.order.shape[0]
+
+
+# ----------------------------------------------------------------------------- keys
+@njit(cache=True, inline="always")
+def _spread2(v):
+    # interleave the low 21 bits of v with one zero bit between (2D Morton)
+    v = v & np.uint64(0x1FFFFF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x0000FFFF0000FFFF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x00FF00FF00FF00FF)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x3333333333333333)
+    v = (v | (v << np.uint64(1))) & np.uint64(0x5555555555555555)
+    return v
+
+
+@njit(cache=True, inline="always")
+def _spread3(v):
+    # interleave the low 21 bits of v with two zero bits between (3D Morton)
+    v = v & np.uint64(0x1FFFFF)
+    v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return v
+
+
+@njit(cache=True, inline="always")
+def _quantise(x, lo, inv):
+    f = (x - lo) * inv
+    if not (f > 0.0):
+        return np.uint64(0)
+    if f >= 2097151.0:
+        return np.uint64(2097151)
+    return np.uint64(int(f))
+
+
+@njit(cache=True, parallel=True)
+def _morton_keys(pos, ndim, centre, half):
+    """Morton keys relative to the cube (centre, half); x is the most significant axis."""
+    n = pos.shape[0]
+    keys = np.empty(n, dtype=np.uint64)
+    lo0 = centre[0] - half
+    lo1 = centre[1] - half
+    lo2 = centre[2] - half
+    inv = (1 << LEVELS) / (2.0 * half) if half > 0 else 0.0
+    for i in prange(n):
+        a = _quantise(pos[i, 0], lo0, inv)
+        b = _quantise(pos[i, 1], lo1, inv)
+        if ndim == 3:
+            c = _quantise(pos[i, 2], lo2, inv)
+            keys[i] = (_spread3(a) << np.uint64(2)) | (_spread3(b) << np.uint64(1)) | _spread3(c)
+        else:
+            keys[i] = (_spread2(a) << np.uint64(1)) | _spread2(b)
+    return keys
+
+
+@njit(cache=True)
+def _keys_serial(pos, s, e, ndim, centre, half, keys):
+    lo0 = centre[0] - half
+    lo1 = centre[1] - half
+    lo2 = centre[2] - half
+    inv = (1 << LEVELS) / (2.0 * half) if half > 0 else 0.0
+    for i in range(s, e):
+        a = _quantise(pos[i, 0], lo0, inv)
+        b = _quantise(pos[i, 1], lo1, inv)
+        if ndim == 3:
+            c = _quantise(pos[i, 2], lo2, inv)
+            keys[i] = (_spread3(a) << np.uint64(2)) | (_spread3(b) << np.uint64(1)) | _spread3(c)
+        else:
+            keys[i] = (_spread2(a) << np.uint64(1)) | _spread2(b)
+
+
+@njit(cache=True, parallel=True)
+def _bounds(pos):
+    n = pos.shape[0]
+    nchunk = 64 if n > 64 * 1024 else 1
+    lo = np.full((nchunk, 3), np.inf)
+    hi = np.full((nchunk, 3), -np.inf)
+    bad = np.zeros(nchunk, dtype=np.int64)
+    step = (n + nchunk - 1) // nchunk
+    for c in prange(nchunk):
+        for i in range(c * step, min(n, (c + 1) * step)):
+            for d in range(3):
+                x = pos[i, d]
+                if not np.isfinite(x):
+                    bad[c] += 1
+                if x < lo[c, d]:
+                    lo[c, d] = x
+                if x > hi[c, d]:
+                    hi[c, d] = x
+    rlo = np.empty(3)
+    rhi = np.empty(3)
+    for d in range(3):
+        rlo[d] = lo[:, d].min()
+        rhi[d] = hi[:, d].max()
+    return rlo, rhi, bad.sum()
+
+
+@njit(cache=True, parallel=True)
+def _gather_rows(a, order):
+    n = order.shape[0]
+    out = np.empty((n, a.shape[1]))
+    for k in prange(n):
+        j = order[k]
+        for d in range(a.shape[1]):
+            out[k, d] = a[j, d]
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _gather(a, order):
+    n = order.shape[0]
+    out = np.empty(n, dtype=a.dtype)
+    for k in prange(n):
+        out[k] = a[order[k]]
+    return out
+
+
+# ----------------------------------------------------------------------------- build
+@njit(cache=True)
+def _build_topology(spos, keys, order, ndim, leaf_size, c0, h0):
+    """Top-down cut of the Morton-sorted particles into nodes (DFS pre-order).
+
+    Reorders spos/keys/order in place where a segment has to be re-keyed.
+    """
+    n = spos.shape[0]
+    maxn = 2 * n + 1
+    start = np.empty(maxn, dtype=np.int64)
+    count = np.empty(maxn, dtype=np.int64)
+    parent = np.empty(maxn, dtype=np.int64)
+    depth = np.empty(maxn, dtype=np.int64)
+    leaf = np.zeros(maxn, dtype=np.bool_)
+    centre = np.empty((maxn, 3))
+    half = np.empty(maxn)
+    nch = 1 << ndim
+    mask = np.uint64(nch - 1)
+    # stack
+    st_s = np.empty(maxn, dtype=np.int64)
+    st_e = np.empty(maxn, dtype=np.int64)
+    st_lev = np.empty(maxn, dtype=np.int64)
+    st_dep = np.empty(maxn, dtype=np.int64)
+    st_par = np.empty(maxn, dtype=np.int64)
+    st_c = np.empty((maxn, 3))
+    st_h = np.empty(maxn)
+    sp = 0
+    st_s[0] = 0
+    st_e[0] = n
+    st_lev[0] = 0
+    st_dep[0] = 0
+    st_par[0] = -1
+    st_c[0, 0] = c0[0]
+    st_c[0, 1] = c0[1]
+    st_c[0, 2] = c0[2]
+    st_h[0] = h0
+    sp = 1
+    nn = 0
+    bs = np.empty(nch + 1, dtype=np.int64)
+    cc = np.empty(3)
+    while sp > 0:
+        sp -= 1
+        s = st_s[sp]
+        e = st_e[sp]
+        lev = st_lev[sp]
+        dep = st_dep[sp]
+        par = st_par[sp]
+        cc[0] = st_c[sp, 0]
+        cc[1] = st_c[sp, 1]
+        cc[2] = st_c[sp, 2]
+        hh = st_h[sp]
+        isleaf = False
+        nonempty = 0
+        while True:
+            if e - s <= leaf_size or dep >= MAX_DEPTH:
+                isleaf = True
+                break
+            if lev >= LEVELS:
+                # keys exhausted: zero extent -> leaf of duplicates, else re-key segment
+                ext = 0.0
+                for d in range(3):
+                    mn = spos[s, d]
+                    mx = spos[s, d]
+                    for i in range(s + 1, e):
+                        x = spos[i, d]
+                        if x < mn:
+                            mn = x
+                        if x > mx:
+                            mx = x
+                    if mx - mn > ext:
+                        ext = mx - mn
+                if ext <= 0.0 or hh <= 0.0:
+                    isleaf = True
+                    break
+                _keys_serial(spos, s, e, ndim, cc, hh, keys)
+                perm = np.argsort(keys[s:e], kind="mergesort")
+                tk = keys[s:e][perm]
+                to = order[s:e][perm]
+                tp = spos[s:e][perm]
+                keys[s:e] = tk
+                order[s:e] = to
+                spos[s:e] = tp
+                lev = 0
+            shift = np.uint64((LEVELS - 1 - lev) * ndim)
+            # child boundaries (digits are non-decreasing along the segment)
+            i = s
+            nonempty = 0
+            lastd = 0
+            for dg in range(nch):
+                bs[dg] = i
+                while i < e and ((keys[i] >> shift) & mask) == np.uint64(dg):
+                    i += 1
+                if i > bs[dg]:
+                    nonempty += 1
+                    lastd = dg
+            bs[nch] = e
+            if nonempty == 1:
+                # collapse: shrink the cell to the only occupied child and continue
+                q = hh * 0.5
+                for a in range(ndim):
+                    bit = (lastd >> (ndim - 1 - a)) & 1
+                    cc[a] += q if bit else -q
+                hh = q
+                lev += 1
+                dep += 1
+                continue
+            break
+        me = nn
+        nn += 1
+        start[me] = s
+        count[me] = e - s
+        parent[me] = par
+        depth[me] = dep
+        leaf[me] = isleaf
+        centre[me, 0] = cc[0]
+        centre[me, 1] = cc[1]
+        centre[me, 2] = cc[2]
+        half[me] = hh
+        if not isleaf:
+            q = hh * 0.5
+            for dg in range(nch - 1, -1, -1):
+                cs = bs[dg]
+                ce = bs[dg + 1]
+                if ce > cs:
+                    st_s[sp] = cs
+                    st_e[sp] = ce
+                    st_lev[sp] = lev + 1
+                    st_dep[sp] = dep + 1
+                    st_par[sp] = me
+                    for a in range(3):
+                        st_c[sp, a] = cc[a]
+                    for a in range(ndim):
+                        bit = (dg >> (ndim - 1 - a)) & 1
+                        st_c[sp, a] += q if bit else -q
+                    st_h[sp] = q
+                    sp += 1
+    # subtree sizes -> next pointers (children have larger indices than parents)
+    size = np.ones(nn, dtype=np.int64)
+    for i in range(nn - 1, 0, -1):
+        size[parent[i]] += size[i]
+    nxt = np.empty(nn, dtype=np.int64)
+    for i in range(nn):
+        nxt[i] = i + size[i]
+    return (start[:nn].copy(), count[:nn].copy(), nxt, parent[:nn].copy(), depth[:nn].copy(),
+            leaf[:nn].copy(), centre[:nn].copy(), half[:nn].copy())
+
+
+@njit(cache=True, parallel=True)
+def _leaf_moments(spos, smass, start, count, leaves, bmin, bmax, mass, com, second):
+    for li in prange(leaves.shape[0]):
+        nd = leaves[li]
+        s = start[nd]
+        e = s + count[nd]
+        m = 0.0
+        cx = 0.0
+        cy = 0.0
+        cz = 0.0
+        for d in range(3):
+            bmin[nd, d] = spos[s, d]
+            bmax[nd, d] = spos[s, d]
+        for i in range(s, e):
+            mi = smass[i]
+            m += mi
+            cx += mi * spos[i, 0]
+            cy += mi * spos[i, 1]
+            cz += mi * spos[i, 2]
+            for d in range(3):
+                x = spos[i, d]
+                if x < bmin[nd, d]:
+                    bmin[nd, d] = x
+                if x > bmax[nd, d]:
+                    bmax[nd, d] = x
+        if m > 0.0:
+            cx /= m
+            cy /= m
+            cz /= m
+        else:
+            cx = 0.5 * (bmin[nd, 0] + bmax[nd, 0])
+            cy = 0.5 * (bmin[nd, 1] + bmax[nd, 1])
+            cz = 0.5 * (bmin[nd, 2] + bmax[nd, 2])
+        sxx = 0.0
+        syy = 0.0
+        szz = 0.0
+        sxy = 0.0
+        sxz = 0.0
+        syz = 0.0
+        for i in range(s, e):
+            mi = smass[i]
+            dx = spos[i, 0] - cx
+            dy = spos[i, 1] - cy
+            dz = spos[i, 2] - cz
+            sxx += mi * dx * dx
+            syy += mi * dy * dy
+            szz += mi * dz * dz
+            sxy += mi * dx * dy
+            sxz += mi * dx * dz
+            syz += mi * dy * dz
+        mass[nd] = m
+        com[nd, 0] = cx
+        com[nd, 1] = cy
+        com[nd, 2] = cz
+        second[nd, 0] = sxx
+        second[nd, 1] = syy
+        second[nd, 2] = szz
+        second[nd, 3] = sxy
+        second[nd, 4] = sxz
+        second[nd, 5] = syz
+
+
+@njit(cache=True, parallel=True)
+def _internal_moments(nodes, leaf, nxt, bmin, bmax, mass, com, second):
+    """Combine children (parallel-axis theorem) for one depth level of nodes."""
+    for ii in prange(nodes.shape[0]):
+        nd = nodes[ii]
+        if leaf[nd]:
+            continue
+        m = 0.0
+        cx = 0.0
+        cy = 0.0
+        cz = 0.0
+        for d in range(3):
+            bmin[nd, d] = np.inf
+            bmax[nd, d] = -np.inf
+        c = nd + 1
+        end = nxt[nd]
+        while c < end:
+            mc = mass[c]
+            m += mc
+            cx += mc * com[c, 0]
+            cy += mc * com[c, 1]
+            cz += mc * com[c, 2]
+            for d in range(3):
+                if bmin[c, d] < bmin[nd, d]:
+                    bmin[nd, d] = bmin[c, d]
+                if bmax[c, d] > bmax[nd, d]:
+                    bmax[nd, d] = bmax[c, d]
+            c = nxt[c]
+        if m > 0.0:
+            cx /= m
+            cy /= m
+            cz /= m
+        else:
+            cx = 0.5 * (bmin[nd, 0] + bmax[nd, 0])
+            cy = 0.5 * (bmin[nd, 1] + bmax[nd, 1])
+            cz = 0.5 * (bmin[nd, 2] + bmax[nd, 2])
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        s4 = 0.0
+        s5 = 0.0
+        c = nd + 1
+        while c < end:
+            mc = mass[c]
+            dx = com[c, 0] - cx
+            dy = com[c, 1] - cy
+            dz = com[c, 2] - cz
+            s0 += second[c, 0] + mc * dx * dx
+            s1 += second[c, 1] + mc * dy * dy
+            s2 += second[c, 2] + mc * dz * dz
+            s3 += second[c, 3] + mc * dx * dy
+            s4 += second[c, 4] + mc * dx * dz
+            s5 += second[c, 5] + mc * dy * dz
+            c = nxt[c]
+        mass[nd] = m
+        com[nd, 0] = cx
+        com[nd, 1] = cy
+        com[nd, 2] = cz
+        second[nd, 0] = s0
+        second[nd, 1] = s1
+        second[nd, 2] = s2
+        second[nd, 3] = s3
+        second[nd, 4] = s4
+        second[nd, 5] = s5
+
+
+@njit(cache=True, parallel=True)
+def _quad_from_second(second, quad):
+    for i in prange(second.shape[0]):
+        tr = second[i, 0] + second[i, 1] + second[i, 2]
+        quad[i, 0] = 3.0 * second[i, 0] - tr
+        quad[i, 1] = 3.0 * second[i, 1] - tr
+        quad[i, 2] = 3.0 * second[i, 2] - tr
+        quad[i, 3] = 3.0 * second[i, 3]
+        quad[i, 4] = 3.0 * second[i, 4]
+        quad[i, 5] = 3.0 * second[i, 5]
+
+
+@njit(cache=True, parallel=True)
+def _leaf_max(vals, start, count, leaves, out):
+    for li in prange(leaves.shape[0]):
+        nd = leaves[li]
+        s = start[nd]
+        m = 0.0
+        for i in range(s, s + count[nd]):
+            if vals[i] > m:
+                m = vals[i]
+        out[nd] = m
+
+
+@njit(cache=True)
+def _propagate_max(parent, leaf, out):
+    for i in range(out.shape[0]):
+        if not leaf[i]:
+            out[i] = 0.0
+    for i in range(out.shape[0] - 1, 0, -1):
+        p = parent[i]
+        if out[i] > out[p]:
+            out[p] = out[i]
+
+
+def node_max(tree: Tree, sorted_vals: np.ndarray) -> np.ndarray:
+    """Per-node maximum of a per-particle quantity given in *sorted* order (O(N))."""
+    out = np.zeros(tree.n_nodes)
+    _leaf_max(sorted_vals, tree.start, tree.count, tree.leaves, out)
+    _propagate_max(tree.parent, tree.leaf, out)
+    return out
+
+
+def check_finite(name: str, a: np.ndarray) -> None:
+    """Raise ValueError if ``a`` holds NaN or inf."""
+    if not np.all(np.isfinite(a)):
+        bad = np.flatnonzero(~np.isfinite(np.asarray(a).reshape(len(a), -1)).all(axis=1))
+        raise ValueError(
+            f"{name} contains NaN or inf (first bad particle index {int(bad[0])}, "
+            f"{bad.size} bad in total); fix the initial conditions or reduce the time step")
+
+
+def build_tree(pos, mass, ndim: int, leaf_size: int = 16, hsml=None) -> Tree:
+    """Build the Morton-ordered tree of ``pos`` (N, 3) with masses ``mass`` (N,).
+
+    ``ndim`` = 3 gives an octree, 2 a quadtree (z ignored, must be 0). ``hsml`` (support
+    radius H per particle) is optional: it fills ``sh`` and node ``hmax`` for symmetric
+    neighbour queries (see ``tree_set_hmax``). Raises ValueError on NaN/inf input.
+    """
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise ValueError(f"pos must have shape (N, 3), got {pos.shape}")
+    n = pos.shape[0]
+    if ndim not in (2, 3):
+        raise ValueError(f"ndim must be 2 or 3, got {ndim}")
+    if n == 0:
+        raise ValueError("build_tree needs at least one particle (got N = 0)")
+    if leaf_size < 1:
+        raise ValueError(f"leaf_size must be >= 1, got {leaf_size}")
+    mass = np.ascontiguousarray(np.broadcast_to(np.asarray(mass, dtype=np.float64), (n,)))
+    lo, hi, nbad = _bounds(pos)
+    if nbad:
+        check_finite("positions", pos)
+    check_finite("masses", mass)
+    c0 = 0.5 * (lo + hi)
+    ext = (hi - lo)[:ndim].max()
+    h0 = 0.5 * ext * (1.0 + 1e-12) if ext > 0 else 1.0
+    if ndim == 2:
+        c0[2] = 0.0
+    keys = _morton_keys(pos, ndim, c0, h0)
+    order = np.argsort(keys, kind="stable").astype(np.int64)
+    keys = keys[order]
+    spos = _gather_rows(pos, order)
+    start, count, nxt, parent, depth, leaf, centre, half = _build_topology(
+        spos, keys, order, ndim, int(leaf_size), c0, float(h0))
+    nn = start.shape[0]
+    smass = _gather(mass, order)
+    leaves = np.flatnonzero(leaf).astype(np.int64)
+    bmin = np.empty((nn, 3))
+    bmax = np.empty((nn, 3))
+    nmass = np.empty(nn)
+    com = np.empty((nn, 3))
+    second = np.empty((nn, 6))
+    quad = np.empty((nn, 6))
+    _leaf_moments(spos, smass, start, count, leaves, bmin, bmax, nmass, com, second)
+    lev_order = np.argsort(depth, kind="stable").astype(np.int64)
+    nlev = int(depth.max()) + 1
+    lev_off = np.searchsorted(depth[lev_order], np.arange(nlev + 1)).astype(np.int64)
+    for d in range(nlev - 1, -1, -1):
+        nodes = lev_order[lev_off[d]:lev_off[d + 1]]
+        _internal_moments(nodes, leaf, nxt, bmin, bmax, nmass, com, second)
+    _quad_from_second(second, quad)
+    if hsml is None:
+        sh = np.zeros(n)
+        hmax = np.zeros(nn)
+    else:
+        hs = np.ascontiguousarray(np.broadcast_to(np.asarray(hsml, dtype=np.float64), (n,)))
+        sh = _gather(hs, order)
+        hmax = np.zeros(nn)
+    tree = Tree(order=order, spos=spos, smass=smass, sh=sh, start=start, count=count,
+                next=nxt, parent=parent, depth=depth, leaf=leaf, leaves=leaves,
+                centre=centre, half=half, bmin=bmin, bmax=bmax, mass=nmass, com=com,
+                quad=quad, second=second, hmax=hmax, level_nodes=lev_order,
+                level_offsets=lev_off, ndim=int(ndim))
+    if hsml is not None:
+        tree.hmax[:] = node_max(tree, sh)
+    return tree
+
+
+def tree_set_hmax(tree: Tree, h) -> Tree:
+    """Store per-particle support radii ``h`` (original order) and per-node max (O(N)).
+
+    Updates ``tree.sh`` and ``tree.hmax`` in place and returns the tree.
+    """
+    h = np.ascontiguousarray(np.broadcast_to(np.asarray(h, dtype=np.float64), (tree.n,)))
+    tree.sh[:] = _gather(h, tree.order)
+    tree.hmax[:] = node_max(tree, tree.sh)
+    return tree
+
+
+# ----------------------------------------------------------------------------- queries
+@njit(cache=True, inline="always")
+def _box_dist2(q0, q1, q2, bmin, bmax, nd, box):
+    """Squared distance from q to the node's bounding box (minimum image where periodic)."""
+    d2 = 0.0
+    for d in range(3):
+        q = q0 if d == 0 else (q1 if d == 1 else q2)
+        lo = bmin[nd, d]
+        hi = bmax[nd, d]
+        L = box[d]
+        if L > 0.0:
+            c = 0.5 * (lo + hi)
+            w = 0.5 * (hi - lo)
+            dc = q - c
+            dc -= L * np.floor(dc / L + 0.5)
+            t = abs(dc) - w
+            if t > 0.0:
+                d2 += t * t
+        else:
+            if q < lo:
+                d2 += (lo - q) * (lo - q)
+            elif q > hi:
+                d2 += (q - hi) * (q - hi)
+    return d2
+
+
+@njit(cache=True, inline="always")
+def _mi(dx, L):
+    if L > 0.0:
+        return dx - L * np.floor(dx / L + 0.5)
+    return dx
+
+
+@njit(cache=True)
+def _gather_walk(q0, q1, q2, r, spos, order, nxt, leaf, start, count, bmin, bmax, box,
+                 out, pos0):
+    """Count (out is None-like: pos0 < 0) or fill neighbours of q within r."""
+    r2 = r * r
+    nn = nxt.shape[0]
+    nd = 0
+    k = 0
+    while nd < nn:
+        if _box_dist2(q0, q1, q2, bmin, bmax, nd, box) >= r2:
+            nd = nxt[nd]
+            continue
+        if leaf[nd]:
+            s = start[nd]
+            for j in range(s, s + count[nd]):
+                dx = _mi(spos[j, 0] - q0, box[0])
+                dy = _mi(spos[j, 1] - q1, box[1])
+                dz = _mi(spos[j, 2] - q2, box[2])
+                if dx * dx + dy * dy + dz * dz < r2:
+                    if pos0 >= 0:
+                        out[pos0 + k] = order[j]
+                    k += 1
+            nd = nxt[nd]
+        else:
+            nd += 1
+    return k
+
+
+@njit(cache=True, parallel=True)
+def _gather_all(spos, order, nxt, leaf, start, count, bmin, bmax, box, qpos, radius):
+    m = qpos.shape[0]
+    cnt = np.empty(m, dtype=np.int64)
+    dummy = np.empty(0, dtype=np.int64)
+    for i in prange(m):
+        cnt[i] = _gather_walk(qpos[i, 0], qpos[i, 1], qpos[i, 2], radius[i], spos, order,
+                              nxt, leaf, start, count, bmin, bmax, box, dummy, -1)
+    off = np.empty(m + 1, dtype=np.int64)
+    off[0] = 0
+    for i in range(m):
+        off[i + 1] = off[i] + cnt[i]
+    idx = np.empty(off[m], dtype=np.int64)
+    for i in prange(m):
+        _gather_walk(qpos[i, 0], qpos[i, 1], qpos[i, 2], radius[i], spos, order,
+                     nxt, leaf, start, count, bmin, bmax, box, idx, off[i])
+        idx[off[i]:off[i + 1]] = np.sort(idx[off[i]:off[i + 1]])
+    return off, idx
+
+
+@njit(cache=True)
+def _sym_walk(q0, q1, q2, hi, sh, hmax, spos, order, nxt, leaf, start, count, bmin, bmax,
+              box, out, pos0):
+    nn = nxt.shape[0]
+    nd = 0
+    k = 0
+    while nd < nn:
+        r = hi if hi > hmax[nd] else hmax[nd]
+        if _box_dist2(q0, q1, q2, bmin, bmax, nd, box) >= r * r:
+            nd = nxt[nd]
+            continue
+        if leaf[nd]:
+            s = start[nd]
+            for j in range(s, s + count[nd]):
+                dx = _mi(spos[j, 0] - q0, box[0])
+                dy = _mi(spos[j, 1] - q1, box[1])
+                dz = _mi(spos[j, 2] - q2, box[2])
+                rj = hi if hi > sh[j] else sh[j]
+                if dx * dx + dy * dy + dz * dz < rj * rj:
+                    if pos0 >= 0:
+                        out[pos0 + k] = order[j]
+                    k += 1
+            nd = nxt[nd]
+        else:
+            nd += 1
+    return k
+
+
+@njit(cache=True, parallel=True)
+def _sym_all(spos, sh, hmax, order, nxt, leaf, start, count, bmin, bmax, box):
+    n = spos.shape[0]
+    cnt = np.empty(n, dtype=np.int64)
+    dummy = np.empty(0, dtype=np.int64)
+    for k in prange(n):
+        cnt[order[k]] = _sym_walk(spos[k, 0], spos[k, 1], spos[k, 2], sh[k], sh, hmax, spos,
+                                  order, nxt, leaf, start, count, bmin, bmax, box, dummy, -1)
+    off = np.empty(n + 1, dtype=np.int64)
+    off[0] = 0
+    for i in range(n):
+        off[i + 1] = off[i] + cnt[i]
+    idx = np.empty(off[n], dtype=np.int64)
+    for k in prange(n):
+        i = order[k]
+        _sym_walk(spos[k, 0], spos[k, 1], spos[k, 2], sh[k], sh, hmax, spos, order, nxt,
+                  leaf, start, count, bmin, bmax, box, idx, off[i])
+        idx[off[i]:off[i + 1]] = np.sort(idx[off[i]:off[i + 1]])
+    return off, idx
+
+
+def _box_arr(box):
+    if box is None:
+        return np.zeros(3)
+    b = np.zeros(3)
+    bb = np.asarray(box, dtype=np.float64).ravel()
+    b[: bb.size] = bb
+    if np.any(~np.isfinite(b)) or np.any(b < 0):
+        raise ValueError(f"box must hold 3 finite periods >= 0 (0 = not periodic), got {box}")
+    return b
+
+
+def neighbours_gather(tree: Tree, pos, query_pos, radius, box=None):
+    """All particles j with |x_j - q_i| < radius[i] for each query point q_i.
+
+    ``pos`` must be the positions the tree was built from (the tree's sorted copy is used).
+    ``box`` (3,) periodic period per axis, 0 = open; minimum-image distances where > 0.
+    Returns CSR ``(offsets (M+1,) int64, idx int64)``; idx ascending within each query.
+    """
+    if pos is not None and np.shape(pos)[0] != tree.n:
+        raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
+    q = np.ascontiguousarray(query_pos, dtype=np.float64).reshape(-1, 3)
+    r = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, dtype=np.float64), (q.shape[0],)))
+    check_finite("query_pos", q)
+    check_finite("radius", r)
+    return _gather_all(tree.spos, tree.order, tree.next, tree.leaf, tree.start, tree.count,
+                       tree.bmin, tree.bmax, _box_arr(box), q, r)
+
+
+def neighbours_symmetric(tree: Tree, pos, h, box=None):
+    """For each particle i all j (i included) with r_ij < max(h_i, h_j).
+
+    ``h`` is the support radius per particle (original order); node maxima are refreshed
+    here (``tree_set_hmax``). Returns CSR ``(offsets (N+1,), idx)`` indexed by original
+    particle index, idx ascending within each list.
+    """
+    if pos is not None and np.shape(pos)[0] != tree.n:
+        raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
+    h = np.asarray(h, dtype=np.float64)
+    check_finite("h", np.broadcast_to(h, (tree.n,)))
+    tree_set_hmax(tree, h)
+    return _sym_all(tree.spos, tree.sh, tree.hmax, tree.order, tree.next, tree.leaf,
+                    tree.start, tree.count, tree.bmin, tree.bmax, _box_arr(box))

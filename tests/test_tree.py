@@ -1,0 +1,154 @@
+"""Tree build and neighbour queries against brute force."""
+import numpy as np
+import pytest
+
+from sphsim.physics.tree import build_tree, neighbours_gather, neighbours_symmetric, tree_set_hmax
+
+
+def _brute_gather(pos, q, r, box):
+    out = []
+    for i in range(q.shape[0]):
+        d = pos - q[i]
+        for a in range(3):
+            if box[a] > 0:
+                d[:, a] -= box[a] * np.floor(d[:, a] / box[a] + 0.5)
+        out.append(np.flatnonzero(np.einsum("ij,ij->i", d, d) < r[i] ** 2))
+    return out
+
+
+def _cloud(n, ndim, seed=0):
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(n, 3))
+    if ndim == 2:
+        pos[:, 2] = 0.0
+    return pos
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_tree_structure_and_moments(ndim):
+    n = 5000
+    pos = _cloud(n, ndim)
+    rng = np.random.default_rng(3)
+    m = rng.uniform(0.5, 1.5, n)
+    t = build_tree(pos, m, ndim, leaf_size=8)
+    assert np.array_equal(np.sort(t.order), np.arange(n))
+    assert np.array_equal(t.spos, pos[t.order])
+    assert np.all(t.count[t.leaf] <= 8)
+    # leaves tile the sorted range exactly once, in order
+    ls = t.leaves
+    assert t.start[ls[0]] == 0 and np.all(t.start[ls[1:]] == t.start[ls[:-1]] + t.count[ls[:-1]])
+    assert t.count[ls].sum() == n
+    # every node's moments equal the direct sums over its particle range
+    for nd in np.random.default_rng(1).integers(0, t.n_nodes, 50).tolist() + [0]:
+        s, c = t.start[nd], t.count[nd]
+        p, mm = t.spos[s:s + c], t.smass[s:s + c]
+        com = (mm[:, None] * p).sum(0) / mm.sum()
+        assert np.isclose(t.mass[nd], mm.sum())
+        assert np.allclose(t.com[nd], com, atol=1e-12)
+        d = p - com
+        r2 = (d * d).sum(1)
+        qxx = (mm * (3 * d[:, 0] ** 2 - r2)).sum()
+        qxy = (mm * 3 * d[:, 0] * d[:, 1]).sum()
+        assert np.isclose(t.quad[nd, 0], qxx, atol=1e-9 * abs(mm.sum()))
+        assert np.isclose(t.quad[nd, 3], qxy, atol=1e-9 * abs(mm.sum()))
+        assert np.all(t.bmin[nd] == p.min(0)) and np.all(t.bmax[nd] == p.max(0))
+    if ndim == 2:
+        assert np.all(t.quad[:, 4] == 0) and np.all(t.quad[:, 5] == 0)
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+@pytest.mark.parametrize("periodic", [False, True])
+def test_gather_matches_brute_force(ndim, periodic):
+    rng = np.random.default_rng(5)
+    n = 3000
+    pos = rng.uniform(0, 1, (n, 3))
+    if ndim == 2:
+        pos[:, 2] = 0
+    box = np.array([1.0, 1.0, 1.0 if ndim == 3 else 0.0]) if periodic else np.zeros(3)
+    t = build_tree(pos, np.ones(n), ndim)
+    q = rng.uniform(-0.1, 1.1, (200, 3))
+    if ndim == 2:
+        q[:, 2] = 0
+    r = rng.uniform(0.0, 0.25, 200)
+    off, idx = neighbours_gather(t, pos, q, r, box)
+    assert off.dtype == np.int64 and idx.dtype == np.int64 and off.shape == (201,)
+    ref = _brute_gather(pos, q, r, box)
+    for i in range(200):
+        assert np.array_equal(idx[off[i]:off[i + 1]], ref[i])
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_symmetric_matches_brute_force(ndim):
+    rng = np.random.default_rng(7)
+    n = 2000
+    pos = _cloud(n, ndim, 7)
+    h = rng.uniform(0.05, 0.4, n) * (1 + 3 * (rng.uniform(size=n) < 0.02))
+    t = build_tree(pos, np.ones(n), ndim)
+    off, idx = neighbours_symmetric(t, pos, h, np.zeros(3))
+    for i in range(n):
+        d = np.linalg.norm(pos - pos[i], axis=1)
+        ref = np.flatnonzero(d < np.maximum(h, h[i]))
+        assert np.array_equal(idx[off[i]:off[i + 1]], ref)
+    # periodic symmetric in a unit box
+    pos = rng.uniform(0, 1, (n, 3))
+    if ndim == 2:
+        pos[:, 2] = 0
+    box = np.array([1.0, 1.0, 1.0 if ndim == 3 else 0.0])
+    t = build_tree(pos, np.ones(n), ndim)
+    off, idx = neighbours_symmetric(t, pos, h, box)
+    for i in range(0, n, 7):
+        d = pos - pos[i]
+        d -= box * np.floor(d / np.where(box > 0, box, 1) + 0.5) * (box > 0)
+        ref = np.flatnonzero(np.linalg.norm(d, axis=1) < np.maximum(h, h[i]))
+        assert np.array_equal(idx[off[i]:off[i + 1]], ref)
+
+
+def test_tree_set_hmax():
+    pos = _cloud(1000, 3)
+    t = build_tree(pos, np.ones(1000), 3, hsml=np.full(1000, 0.1))
+    assert np.allclose(t.hmax, 0.1)
+    h = np.linspace(0.01, 1.0, 1000)
+    tree_set_hmax(t, h)
+    assert t.hmax[0] == 1.0
+    for nd in range(t.n_nodes):
+        s, c = t.start[nd], t.count[nd]
+        assert t.hmax[nd] == h[t.order[s:s + c]].max()
+
+
+def test_robust_inputs():
+    # N = 1
+    t = build_tree(np.zeros((1, 3)), np.ones(1), 3)
+    off, idx = neighbours_symmetric(t, np.zeros((1, 3)), np.ones(1), None)
+    assert list(off) == [0, 1] and list(idx) == [0]
+    # exact duplicates: one leaf, finite depth
+    pos = np.tile([[0.3, -0.2, 0.1]], (1000, 1))
+    t = build_tree(pos, np.ones(1000), 3, leaf_size=4)
+    assert t.depth.max() < 250
+    off, idx = neighbours_gather(t, pos, pos[:3], np.full(3, 1e-3))
+    assert np.array_equal(idx[off[0]:off[1]], np.arange(1000))
+    # clustered + one particle at 1e8 radius
+    rng = np.random.default_rng(2)
+    pos = rng.normal(size=(3000, 3)) * 1e-6
+    pos[0] = [1e8, 0, 0]
+    pos[1:5] = rng.normal(size=(4, 3))
+    t = build_tree(pos, np.ones(3000), 3)
+    assert np.all(t.count[t.leaf] <= 16)
+    q = pos[5:15]
+    off, idx = neighbours_gather(t, pos, q, np.full(10, 1e-6))
+    ref = _brute_gather(pos, q, np.full(10, 1e-6), np.zeros(3))
+    for i in range(10):
+        assert np.array_equal(idx[off[i]:off[i + 1]], ref[i])
+    # NaN input
+    pos = rng.normal(size=(100, 3))
+    pos[17, 1] = np.nan
+    with pytest.raises(ValueError, match="positions"):
+        build_tree(pos, np.ones(100), 3)
+
+
+def test_deterministic_repeat():
+    pos = _cloud(4000, 3, 11)
+    h = np.full(4000, 0.2)
+    t = build_tree(pos, np.ones(4000), 3)
+    a = neighbours_symmetric(t, pos, h, None)
+    b = neighbours_symmetric(build_tree(pos, np.ones(4000), 3), pos, h, None)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
