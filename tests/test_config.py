@@ -1,0 +1,86 @@
+"""Config validation: every bad input gives exit 2 with a message naming the key/file, no traceback."""
+import pytest
+import yaml
+
+from sphsim.config import ConfigError, load_config, parse_set, resolve
+from tests.conftest import write_yaml
+
+GOOD = """
+scenario: uniform_sphere
+initial_conditions: {n_particles: 50, internal_energy: 0.1}
+physics: {gravity: {method: direct}}
+time: {t_end: 0.1}
+"""
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("scenario: uniform_sphere\nphysics: {gravity: {thetaa: 0.5}}\n", "physics.gravity.theta"),
+    ("scenario: uniform_sphere\ninitial_conditions: {n_particles: 0}\n", "initial_conditions.n_particles"),
+    ("scenario: uniform_sphere\nphysics: {gravity: {theta: -1}}\n", "physics.gravity.theta"),
+    ("scenario: uniform_sphere\nphysics: {eos: {type: adiabatic, gamma: 1.0}}\n", "physics.eos.gamma"),
+    ("scenario: uniform_sphere\ntime: {t_end: 0}\n", "time.t_end"),
+    ("scenario: uniform_sphere\ntime: {t_end: -2}\n", "time.t_end"),
+    ("scenario: uniform_sphere\nphysics: {gravity: {theta: fast}}\n", "physics.gravity.theta"),
+    ("scenario: unifrom_sphere\n", "uniform_sphere"),
+    ("scenario: uniform_sphere\ninitial_conditions: {n_partcles: 10}\n", "initial_conditions.n_particles"),
+    ("scenario: uniform_sphere\nphysics: [1, 2\n", "not valid YAML"),
+    ("scenario: uniform_sphere\ndomain: {periodic: true}\n", "periodic self-gravity"),
+])
+def test_bad_config_exit2(tmp_path, cli, text, needle):
+    p = write_yaml(tmp_path / "bad.yaml", text)
+    r = cli("run", p, "--out", str(tmp_path / "run"), "--quiet")
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr
+    assert "Traceback" not in r.stderr + r.stdout
+    assert not (tmp_path / "run" / "snapshots").exists()
+
+
+def test_missing_file_exit2(tmp_path, cli):
+    r = cli("run", str(tmp_path / "nope.yaml"), "--quiet")
+    assert r.returncode == 2 and "nope.yaml" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_set_overrides_and_types(tmp_path):
+    p = write_yaml(tmp_path / "c.yaml", GOOD)
+    cfg = load_config(p, ["physics.gravity.theta=0.5", "initial_conditions.n_particles=20",
+                          "output.extra_fields=[Acceleration]"])
+    assert cfg["physics"]["gravity"]["theta"] == 0.5
+    assert cfg["initial_conditions"]["n_particles"] == 20
+    assert cfg["output"]["extra_fields"] == ["Acceleration"]
+    assert cfg["physics"]["gravity"]["method"] == "direct"  # untouched key from the file
+    with pytest.raises(ConfigError, match="physics.gravity.theta"):
+        load_config(p, ["physics.gravity.thta=0.5"])
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        parse_set(["physics.gravity.theta"])
+
+
+def test_resolved_config_has_every_default(tmp_path, cli):
+    p = write_yaml(tmp_path / "c.yaml", GOOD)
+    r = cli("config", p, "--set", "physics.gravity.theta=0.4")
+    assert r.returncode == 0, r.stderr
+    cfg = yaml.safe_load(r.stdout)
+    assert cfg["physics"]["gravity"]["theta"] == 0.4
+    for k in ("softening", "multipole", "enabled", "method"):
+        assert k in cfg["physics"]["gravity"]
+    assert cfg["initial_conditions"]["seed"] == 1
+    # the printed config is itself a valid config that resolves to the same thing
+    assert resolve(cfg) == cfg
+
+
+def test_preset_and_explicit_keys():
+    cfg = resolve({"scenario": "uniform_sphere", "preset": "accurate", "physics": {"gravity": {"theta": 0.6}}})
+    assert cfg["physics"]["gravity"]["theta"] == 0.6      # explicit key wins
+    assert cfg["integrator"]["courant"] == 0.15           # from the preset
+
+
+def test_run_dir_holding_other_run_exit2(tmp_path, cli):
+    p = write_yaml(tmp_path / "c.yaml", GOOD)
+    out = str(tmp_path / "run")
+    r = cli("run", p, "--out", out, "--max-steps", "0", "--quiet")
+    assert r.returncode == 0, r.stderr
+    r = cli("run", p, "--out", out, "--max-steps", "0", "--quiet")
+    assert r.returncode == 2 and "already holds a run" in r.stderr
+    r = cli("run", p, "--out", out, "--max-steps", "0", "--quiet", "--resume", "--set", "physics.gravity.theta=0.3")
+    assert r.returncode == 2 and "physics.gravity.theta" in r.stderr
+    r = cli("run", p, "--out", out, "--max-steps", "0", "--quiet", "--overwrite")
+    assert r.returncode == 0, r.stderr

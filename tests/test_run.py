@@ -1,0 +1,150 @@
+"""The run loop: outputs, diagnostics columns, exact resume, kill -9 safety, thread determinism."""
+import glob
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from sphsim.io.diagnostics import COLUMNS, read_diagnostics
+from sphsim.io.snapshot import read_snapshot
+from tests.conftest import ROOT, write_yaml
+
+CONTRACT = "step,time,dt,n_gas,n_sink,mass,e_kin,e_therm,e_pot,e_tot,px,py,pz,lx,ly,lz,wall_s".split(",")
+
+SCENE = """
+scenario: uniform_sphere
+initial_conditions: {n_particles: 300, internal_energy: 0.2, seed: 4}
+physics:
+  gravity: {method: tree, theta: 0.6, softening: 0.02}
+  hydro: {n_neighbours: 40}
+time: {t_end: 0.1}
+output: {snapshot_dt: 0.025}
+"""
+
+
+def snapshots_equal(d1, d2):
+    f1 = sorted(glob.glob(os.path.join(d1, "snapshots", "*.hdf5")))
+    f2 = sorted(glob.glob(os.path.join(d2, "snapshots", "*.hdf5")))
+    assert [os.path.basename(f) for f in f1] == [os.path.basename(f) for f in f2]
+    for a, b in zip(f1, f2):
+        with h5py.File(a) as fa, h5py.File(b) as fb:
+            assert fa["Header"].attrs["Time"] == fb["Header"].attrs["Time"]
+            for k in fa["PartType0"]:
+                np.testing.assert_array_equal(fa["PartType0"][k][...], fb["PartType0"][k][...], err_msg=f"{a}:{k}")
+    return len(f1)
+
+
+def diag_equal(d1, d2):
+    a = read_diagnostics(os.path.join(d1, "diagnostics.csv"))
+    b = read_diagnostics(os.path.join(d2, "diagnostics.csv"))
+    for k in a:
+        if k != "wall_s":
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    return len(a["step"])
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    from tests.conftest import run_cli
+    d = tmp_path_factory.mktemp("ref")
+    cfg = write_yaml(d / "scene.yaml", SCENE)
+    r = run_cli("run", cfg, "--out", str(d / "run"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    return cfg, str(d / "run")
+
+
+def test_outputs_and_diagnostics(reference_run):
+    cfg, run = reference_run
+    snaps = sorted(glob.glob(os.path.join(run, "snapshots", "snapshot_*.hdf5")))
+    times = [read_snapshot(s).time for s in snaps]
+    np.testing.assert_allclose(times, [0, 0.025, 0.05, 0.075, 0.1], atol=1e-12)
+    with open(os.path.join(run, "diagnostics.csv")) as f:
+        head = f.readline().strip().split(",")
+    assert head[: len(CONTRACT)] == CONTRACT and head == COLUMNS
+    d = read_diagnostics(os.path.join(run, "diagnostics.csv"))
+    assert d["step"][0] == 0 and np.all(np.diff(d["step"]) == 1)
+    assert np.all(np.diff(d["time"]) > 0)
+    np.testing.assert_allclose(d["mass"], 1.0, rtol=1e-12)
+    # the potential energy of a uniform sphere -3/5 G M^2 / R (softened, finite N: within 5%)
+    assert d["e_pot"][0] == pytest.approx(-0.6, rel=0.05)
+    assert d["e_therm"][0] == pytest.approx(0.2, rel=1e-9)
+    # momentum conserved by the symmetric hydro forces and the tree (to tree accuracy)
+    assert np.max(np.abs(d["px"])) < 1e-3 and np.max(np.abs(d["pz"])) < 1e-3
+    assert np.max(d["energy_error"]) < 5e-3
+    assert os.path.exists(os.path.join(run, "checkpoints"))
+    assert "active modules" in open(os.path.join(run, "log.txt")).read()
+
+
+def test_resume_is_bitwise(reference_run, tmp_path, cli):
+    cfg, ref = reference_run
+    nsteps = int(read_diagnostics(os.path.join(ref, "diagnostics.csv"))["step"][-1])
+    k = int(np.random.default_rng().integers(1, nsteps - 1))
+    out = str(tmp_path / "run")
+    r = cli("run", cfg, "--out", out, "--quiet", "--max-steps", str(k))
+    assert r.returncode == 0, r.stderr
+    assert int(read_diagnostics(os.path.join(out, "diagnostics.csv"))["step"][-1]) == k
+    r = cli("run", cfg, "--out", out, "--quiet", "--resume")
+    assert r.returncode == 0, r.stderr
+    assert snapshots_equal(ref, out) == 5
+    assert diag_equal(ref, out) == nsteps + 1
+
+
+def test_max_steps_zero_writes_initial_snapshot(tmp_path, cli):
+    cfg = write_yaml(tmp_path / "s.yaml", SCENE)
+    r = cli("run", cfg, "--out", str(tmp_path / "r"), "--quiet", "--max-steps", "0")
+    assert r.returncode == 0, r.stderr
+    assert [os.path.basename(p) for p in glob.glob(str(tmp_path / "r/snapshots/*"))] == ["snapshot_0000.hdf5"]
+    assert len(glob.glob(str(tmp_path / "r/checkpoints/checkpoint_*.hdf5"))) == 1
+
+
+def test_thread_count_determinism(reference_run, tmp_path, cli):
+    cfg, ref = reference_run
+    out = str(tmp_path / "one")
+    r = cli("run", cfg, "--out", out, "--quiet", env={"NUMBA_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr
+    snapshots_equal(ref, out)
+
+
+def test_sigint_checkpoints_and_exit_130(tmp_path):
+    cfg = write_yaml(tmp_path / "s.yaml", SCENE.replace("t_end: 0.1", "t_end: 100.0"))
+    out = str(tmp_path / "r")
+    p = subprocess.Popen([sys.executable, "-m", "sphsim.cli", "run", cfg, "--out", out, "--quiet"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not os.path.exists(os.path.join(out, "snapshots", "snapshot_0001.hdf5")):
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    from sphsim.io.checkpoint import latest_checkpoint, read_checkpoint
+    gas, sinks, sc, _ = read_checkpoint(latest_checkpoint(os.path.join(out, "checkpoints")))
+    assert sc["step"] == int(read_diagnostics(os.path.join(out, "diagnostics.csv"))["step"][-1])
+
+
+def test_kill9_leaves_only_complete_files(tmp_path, cli):
+    cfg = write_yaml(tmp_path / "s.yaml", SCENE.replace("t_end: 0.1", "t_end: 100.0").replace(
+        "snapshot_dt: 0.025", "snapshot_dt: 0.002, checkpoint_wall_s: 0.05"))
+    out = str(tmp_path / "r")
+    rng = np.random.default_rng()
+    p = subprocess.Popen([sys.executable, "-m", "sphsim.cli", "run", cfg, "--out", out, "--quiet"], cwd=ROOT,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(glob.glob(os.path.join(out, "snapshots", "*.hdf5"))) < 3:
+        time.sleep(0.05)
+    time.sleep(float(rng.uniform(0, 1.0)))
+    p.kill()
+    p.wait()
+    for f in glob.glob(os.path.join(out, "snapshots", "*.hdf5")) + glob.glob(os.path.join(out, "checkpoints", "*.hdf5")):
+        with h5py.File(f) as h:  # every file under its final name is complete and readable
+            assert len(h.keys()) > 0
+    for f in glob.glob(os.path.join(out, "snapshots", "*.hdf5")):
+        read_snapshot(f)
+    # and the run resumes from what is there
+    r = cli("run", cfg, "--out", out, "--quiet", "--resume", "--max-steps", "5", "--set", "time.t_end=100.0")
+    assert r.returncode == 0, r.stderr
+    assert not glob.glob(os.path.join(out, "checkpoints", "*.tmp"))
