@@ -1,0 +1,237 @@
+"""SPH density summation with adaptive smoothing lengths (support radius H).
+
+For each particle i we solve (Springel & Hernquist 2002; Price 2012, sec. 4, eqs. 10-11)
+
+    rho_i = sum_j m_j W(|x_i - x_j|, H_i)                         (kernel sum, self included)
+    H_i   = eta (m_i / rho_i)^(1/d),   eta = kernels.eta_for(n_neighbours, d)
+
+i.e. the root of  f(H) = rho_sum(H) - m_i (eta / H)^d,  with Newton-Raphson
+(f'(H) = d rho_sum/dH + d m_i eta^d / H^(d+1)) safeguarded by bisection on a bracket
+[lo, hi] with f(lo) < 0 < f(hi), to relative tolerance ``tol`` in H.  The grad-h term is
+(Price 2012 eq. 31)
+
+    Omega_i = 1 - (dH_i/drho_i) sum_j m_j dW_ij(H_i)/dH_i
+            = 1 + H_i / (d rho_i) sum_j m_j dW_ij/dH,   dW/dH = -(d w + q w') / H^(d+1).
+
+Neighbour candidates come from the tree (``neighbours_gather``) within
+``search_factor * H`` of each particle; a particle whose root lies beyond its candidate
+radius is re-gathered with a larger radius in the next round (rounds are over *sets* of
+particles, never Python loops over particles).
+
+Edge cases: a particle with fewer neighbours than asked (isolated; e.g. N = 1) has no root
+below ``h_max``; its H is capped at ``h_max`` (default: twice the extent of the particle
+distribution, at most half the smallest periodic period) and rho is the kernel sum there
+(for N = 1 the self contribution m C_d w(0) / h_max^d), Omega = 1.  Exact duplicates are
+ordinary neighbours at r = 0.  ``adaptive=False`` (fixed-h / seed mode) keeps H and returns
+Omega = 1 (H does not depend on rho).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .kernels import kernel_dshape, kernel_norm, kernel_shape, eta_for, min_neighbours
+
+ST_DONE = 0
+ST_MORE = 1   # root lies beyond the candidate radius: re-gather
+ST_CAPPED = 2  # isolated: H capped at h_max
+
+
+@njit(cache=True, inline="always")
+def min_image(dx, L):
+    """Minimum-image separation along one axis (L = 0: open)."""
+    if L > 0.0:
+        dx -= L * np.rint(dx / L)
+    return dx
+
+
+@njit(cache=True)
+def _ksum(i, H, pos, mass, offs, nbr, a, ndim, kid, box):
+    """rho_sum(H), d rho_sum / dH and the neighbour count for particle i (candidate row a)."""
+    invh = 1.0 / H
+    rs = 0.0
+    drs = 0.0
+    cnt = 0
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    for k in range(offs[a], offs[a + 1]):
+        j = nbr[k]
+        dx = min_image(xi - pos[j, 0], box[0])
+        dy = min_image(yi - pos[j, 1], box[1])
+        dz = min_image(zi - pos[j, 2], box[2])
+        r2 = dx * dx + dy * dy + dz * dz
+        q = math.sqrt(r2) * invh
+        if q < 1.0:
+            w = kernel_shape(q, ndim, kid)
+            dw = kernel_dshape(q, ndim, kid)
+            rs += mass[j] * w
+            drs -= mass[j] * (ndim * w + q * dw)
+            cnt += 1
+    c = kernel_norm(ndim, kid)
+    hd = invh ** ndim
+    return c * rs * hd, c * drs * hd * invh, cnt
+
+
+@njit(parallel=True, cache=True)
+def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, max_iter,
+           hmax, adaptive, rho, omega, nneigh, status):
+    etad = eta ** ndim
+    for a in prange(active.shape[0]):
+        i = active[a]
+        mi = mass[i]
+        rsa = rsearch[a]
+        Hc = min(H[i], rsa)
+        if not adaptive:
+            r_, dr_, c_ = _ksum(i, Hc, pos, mass, offs, nbr, a, ndim, kid, box)
+            rho[i] = r_
+            omega[i] = 1.0
+            nneigh[i] = c_
+            status[a] = ST_DONE
+            continue
+        lo = 0.0
+        hi = np.inf
+        st = ST_DONE
+        Hn = Hc
+        for it in range(max_iter):
+            r_, dr_, c_ = _ksum(i, Hc, pos, mass, offs, nbr, a, ndim, kid, box)
+            target = mi * etad / Hc ** ndim
+            f = r_ - target
+            fp = dr_ + ndim * target / Hc
+            if f < 0.0:
+                lo = Hc
+            else:
+                hi = Hc
+            if f < 0.0 and Hc >= hmax:
+                st = ST_CAPPED
+                Hn = hmax
+                break
+            Hn = Hc - f / fp if fp > 0.0 else -1.0
+            upper = min(hi, rsa, hmax)
+            if not (Hn > lo and Hn < upper):
+                if hi < np.inf:
+                    Hn = 0.5 * (lo + hi)
+                elif Hc >= hmax or (Hc >= rsa and rsa >= hmax):
+                    Hn = hmax
+                elif Hc >= rsa:
+                    # root beyond the candidate radius: re-gather around a larger guess
+                    g = Hn if Hn > rsa else 1.5 * rsa
+                    H[i] = min(g, 2.0 * rsa, hmax)
+                    st = ST_MORE
+                    break
+                else:
+                    Hn = min(2.0 * Hc, rsa, hmax)
+            if abs(Hn - Hc) < tol * Hc:
+                break
+            Hc = Hn
+        if st == ST_MORE:
+            status[a] = ST_MORE
+            continue
+        Hc = Hn
+        r_, dr_, c_ = _ksum(i, Hc, pos, mass, offs, nbr, a, ndim, kid, box)
+        H[i] = Hc
+        rho[i] = r_
+        nneigh[i] = c_
+        om = 1.0 + Hc * dr_ / (ndim * r_) if r_ > 0.0 else 1.0
+        if st == ST_CAPPED or not (om > 0.05) or not math.isfinite(om):
+            om = 1.0
+        omega[i] = om
+        status[a] = st
+
+
+def _box3(box):
+    b = np.zeros(3, dtype=np.float64)
+    if box is not None:
+        bb = np.atleast_1d(np.asarray(box, dtype=np.float64))
+        if bb.size == 1:
+            b[:] = bb[0]
+        else:
+            b[: bb.size] = bb
+    return b
+
+
+def default_hmax(pos, ndim, box):
+    """Twice the largest extent of the distribution, at most half the smallest period."""
+    box = _box3(box)
+    ext = 0.0
+    cap = np.inf
+    for k in range(ndim):
+        if box[k] > 0.0:
+            cap = min(cap, 0.5 * box[k])
+            ext = max(ext, box[k])
+        elif pos.shape[0] > 0:
+            ext = max(ext, float(np.ptp(pos[:, k])))
+    return min(2.0 * ext, cap) if ext > 0.0 else (cap if np.isfinite(cap) else 0.0)
+
+
+def initial_guess(pos, mass, ndim, box, eta):
+    """H from the global mean spacing: eta (m_i V / M)^(1/d), V the bounding (or periodic) box."""
+    box = _box3(box)
+    V = 1.0
+    for k in range(ndim):
+        V *= box[k] if box[k] > 0.0 else float(np.ptp(pos[:, k]))
+    M = float(np.sum(mass))
+    if not (V > 0.0 and M > 0.0):
+        return np.zeros(pos.shape[0])
+    return eta * (mass * V / M) ** (1.0 / ndim)
+
+
+def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=True,
+                    tol=1e-4, max_iter=50, h_max=None, search_factor=1.2, gather=None):
+    """Solve H_i and the kernel-sum density (see module docstring).
+
+    Returns ``(h_new, rho, omega, nneigh)``.  ``h`` is the initial guess (entries <= 0 get one
+    from the global mean spacing).  ``gather`` (testing hook) replaces
+    ``tree.neighbours_gather(tree, pos, query_pos, radius, box)``.
+    """
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    mass = np.ascontiguousarray(mass, dtype=np.float64)
+    n = pos.shape[0]
+    kid = int(kid)
+    ndim = int(ndim)
+    boxa = _box3(box)
+    if ndim not in (1, 2, 3):
+        raise ValueError(f"dimensions must be 1, 2 or 3, got {ndim!r}")
+    eta = eta_for(n_neighbours, ndim, kid)
+    if adaptive and n_neighbours <= min_neighbours(ndim, kid):
+        raise ValueError(
+            f"physics.hydro.n_neighbours = {n_neighbours} is too small for this kernel in {ndim}D: "
+            f"the self contribution alone exceeds the target density; use more than "
+            f"{math.ceil(min_neighbours(ndim, kid))} (or smoothing: fixed)")
+    H = np.array(np.broadcast_to(np.asarray(h, dtype=np.float64), (n,)), dtype=np.float64)
+    rho = np.zeros(n)
+    omega = np.ones(n)
+    nneigh = np.zeros(n, dtype=np.int64)
+    if n == 0:
+        return H, rho, omega, nneigh
+    if gather is None:
+        from .tree import neighbours_gather as _ng
+
+        def gather(pos_, q_, r_, b_):
+            return _ng(tree, pos_, q_, r_, b_)
+    hmax = float(h_max) if h_max is not None else default_hmax(pos, ndim, boxa)
+    bad = ~(H > 0.0) | ~np.isfinite(H)
+    if np.any(bad):
+        g = initial_guess(pos, mass, ndim, boxa, eta)
+        H[bad] = g[bad]
+    if not hmax > 0.0:
+        hmax = float(np.max(H)) if np.max(H) > 0.0 else 1.0
+    H[~(H > 0.0)] = hmax
+    np.minimum(H, hmax, out=H)
+    if not adaptive:
+        hmax = np.inf
+    active = np.arange(n, dtype=np.int64)
+    sf = float(search_factor) if adaptive else 1.0
+    for _round in range(max(int(max_iter), 1)):
+        rs = np.minimum(H[active] * sf, hmax) if adaptive else H[active].copy()
+        offs, nbr = gather(pos, np.ascontiguousarray(pos[active]), rs, boxa)
+        status = np.zeros(active.shape[0], dtype=np.int64)
+        _solve(active, pos, mass, H, rs, np.asarray(offs, dtype=np.int64),
+               np.asarray(nbr, dtype=np.int64), eta, ndim, kid, boxa, float(tol),
+               int(max_iter), hmax, bool(adaptive), rho, omega, nneigh, status)
+        active = active[status == ST_MORE]
+        if active.shape[0] == 0:
+            break
+    return H, rho, omega, nneigh

@@ -1,0 +1,95 @@
+"""Equations of state: pressure and sound speed per particle.
+
+* isothermal (0): P = cs0^2 rho, cs = cs0.
+* polytropic (1): P = K rho^gamma, cs = sqrt(gamma P / rho) (the seed design's P = A rho^gamma).
+* adiabatic (2): ideal gas P = (gamma - 1) rho u, cs = sqrt(gamma (gamma - 1) u); u evolves by
+  the SPH energy equation (``hydro.hydro_forces`` returns du/dt).
+* barotropic (3): P = cs0^2 rho [1 + (rho/rho_crit)^(gamma - 1)] (Bate, Bonnell & Price 1995
+  style: isothermal below rho_crit, stiffening as rho^gamma above it);
+  cs = sqrt(dP/drho) = cs0 sqrt(1 + gamma (rho/rho_crit)^(gamma - 1)).
+
+``thermal_energy_u`` gives the specific internal energy used in the energy diagnostics:
+adiabatic: u itself; polytropic: P / ((gamma - 1) rho) (the work integral of P = K rho^gamma);
+isothermal and barotropic: 3/2 P / rho, i.e. the thermal energy of a monatomic gas whose
+temperature is given by P/rho = kT/(mu m_H) (documented choice: in these runs thermal energy is
+not a conserved budget item because the EOS exchanges heat with a bath).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+EOS_TYPES = {"isothermal": 0, "polytropic": 1, "adiabatic": 2, "barotropic": 3}
+
+
+def eos_id(name) -> int:
+    if isinstance(name, (int, np.integer)) and int(name) in EOS_TYPES.values():
+        return int(name)
+    if name in EOS_TYPES:
+        return EOS_TYPES[name]
+    raise ValueError(f"physics.eos.type: unknown equation of state {name!r}; choose one of "
+                     f"{', '.join(EOS_TYPES)}")
+
+
+@njit(parallel=True, cache=True)
+def _eos(rho, u, eos_id, K, gamma, cs0, rho_crit, P, cs):
+    n = rho.shape[0]
+    for i in prange(n):
+        r = rho[i]
+        if eos_id == 0:
+            P[i] = cs0 * cs0 * r
+            cs[i] = cs0
+        elif eos_id == 1:
+            p = K * r ** gamma
+            P[i] = p
+            cs[i] = math.sqrt(gamma * p / r) if r > 0.0 else 0.0
+        elif eos_id == 2:
+            ui = u[i]
+            P[i] = (gamma - 1.0) * r * ui
+            cs[i] = math.sqrt(gamma * (gamma - 1.0) * ui) if ui > 0.0 else 0.0
+        else:
+            x = (r / rho_crit) ** (gamma - 1.0)
+            P[i] = cs0 * cs0 * r * (1.0 + x)
+            cs[i] = cs0 * math.sqrt(1.0 + gamma * x)
+
+
+def _check(eos_id, K, gamma, cs0, rho_crit):
+    if eos_id not in (0, 1, 2, 3):
+        raise ValueError(f"physics.eos.type: unknown eos id {eos_id!r}")
+    if eos_id in (1, 2, 3) and not gamma > 1.0:
+        raise ValueError(f"physics.eos.gamma must be > 1 for this equation of state, got {gamma!r}")
+    if eos_id in (0, 3) and not cs0 > 0.0:
+        raise ValueError(f"physics.eos.cs0 (sound speed) must be > 0, got {cs0!r}")
+    if eos_id == 3 and not rho_crit > 0.0:
+        raise ValueError(f"physics.eos.rho_crit must be > 0 for the barotropic EOS, got {rho_crit!r}")
+    if eos_id == 1 and not K > 0.0:
+        raise ValueError(f"physics.eos.K must be > 0 for the polytropic EOS, got {K!r}")
+
+
+def compute_eos(rho, u, eos_id, K=1.0, gamma=5.0 / 3.0, cs0=1.0, rho_crit=1.0):
+    """Pressure and sound speed ``(P, cs)`` for density ``rho`` and specific energy ``u``."""
+    eos_id = int(eos_id)
+    _check(eos_id, K, gamma, cs0, rho_crit)
+    rho = np.ascontiguousarray(rho, dtype=np.float64)
+    u = np.zeros_like(rho) if u is None else np.ascontiguousarray(u, dtype=np.float64)
+    P = np.empty_like(rho)
+    cs = np.empty_like(rho)
+    _eos(rho, u, eos_id, float(K), float(gamma), float(cs0), float(rho_crit), P, cs)
+    return P, cs
+
+
+def thermal_energy_u(rho, u, eos_id, K=1.0, gamma=5.0 / 3.0, cs0=1.0, rho_crit=1.0):
+    """Specific internal energy for the energy diagnostics (see module docstring)."""
+    eos_id = int(eos_id)
+    rho = np.asarray(rho, dtype=np.float64)
+    if eos_id == 2:
+        return np.array(u, dtype=np.float64, copy=True)
+    P, _ = compute_eos(rho, u, eos_id, K, gamma, cs0, rho_crit)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if eos_id == 1:
+            out = P / ((gamma - 1.0) * rho)
+        else:
+            out = 1.5 * P / rho
+    return np.where(rho > 0.0, out, 0.0)

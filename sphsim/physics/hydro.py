@@ -1,0 +1,286 @@
+"""SPH momentum and energy equations in the grad-h form, with artificial viscosity.
+
+Equations (Price 2012, J. Comput. Phys. 231, 759, eqs. 34-35; Springel & Hernquist 2002),
+x_ij = x_i - x_j (minimum image in periodic boxes), r_hat = x_ij / r, v_ij = v_i - v_j,
+w_ij = v_ij . r_hat, F_ij(H) = dW/dr(r, H) <= 0:
+
+    dv_i/dt = - sum_j m_j [ (P_i + q_i^ij) / (Omega_i rho_i^2) F_ij(H_i)
+                          + (P_j + q_j^ij) / (Omega_j rho_j^2) F_ij(H_j) ] r_hat
+    du_i/dt =   sum_j m_j (P_i + q_i^ij) / (Omega_i rho_i^2) F_ij(H_i) w_ij
+
+Artificial viscosity, ``visc_form=0`` (Monaghan 1997 signal-velocity form as written in
+Price 2012 sec. 4 / Price et al. 2018 eqs. 40-41): for approaching pairs (w_ij < 0)
+
+    q_i^ij = -1/2 rho_i abar_ij fbar_ij v_sig,ij w_ij,   v_sig,ij = (c_i + c_j)/2 - beta w_ij
+
+(abar = (alpha_i + alpha_j)/2, fbar = Balsara factor (f_i + f_j)/2 or 1); with beta = 2 this is
+Monaghan's v_sig = c_i + c_j - 4 w_ij with K = alpha/2.  The viscous heating term follows from
+putting q in the energy equation, so total energy is conserved exactly in continuous time.
+
+``visc_form=1`` (Monaghan & Pongracic 1985; Monaghan 1992 eq. 4.2): for v_ij . x_ij < 0
+
+    Pi_ij = fbar abar (-cbar mu_ij + beta mu_ij^2) / rhobar,  mu_ij = hbar v_ij.x_ij / (r^2 + 0.01 hbar^2)
+    dv_i/dt += -sum_j m_j Pi_ij gradbar W,   du_i/dt += 1/2 sum_j m_j Pi_ij v_ij . gradbar W
+
+with gradbar W = (F_ij(H_i) + F_ij(H_j))/2 r_hat and hbar = (H_i + H_j)/4 (the Monaghan h = H/2).
+In both forms beta multiplies alpha, so alpha = 0 switches viscosity off and alpha = 1,
+beta = 2 is the standard choice.
+
+Balsara (1995) switch: f_i = |div v|_i / (|div v|_i + |curl v|_i + 1e-4 c_i / h_i), h = H/2, with
+(Price 2012 eqs. 100-101)  div v_i = -1/(Omega_i rho_i) sum_j m_j w_ij F_ij(H_i),
+curl v_i = -1/(Omega_i rho_i) sum_j m_j (v_ij x r_hat) F_ij(H_i).
+
+Artificial conductivity (Price 2008, eq. 28), coefficient alpha_u = ``conductivity``:
+
+    du_i/dt += sum_j m_j alpha_u v_sig^u (u_i - u_j) Fbar_ij / rhobar,
+    v_sig^u = sqrt(|P_i - P_j| / rhobar),  Fbar = (F(H_i)/Omega_i + F(H_j)/Omega_j)/2.
+
+Pairwise forces are antisymmetric bit for bit (each i sums its own neighbour list in fixed
+order; no scatter writes), so total momentum is conserved to round-off and results do not
+depend on the thread count.
+
+Returned ``vsig_i`` = max over neighbours of (c_i + c_j)/2 + beta max(-w_ij, 0) (and >= c_i),
+used by :func:`courant_dt`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .density import _box3, min_image
+from .kernels import kernel_dshape, kernel_norm
+
+
+@njit(parallel=True, cache=True)
+def _divcurl(pos, vel, mass, invh, rho, omega, cs, offs, nbr, ndim, kid, box,
+             divv, curlv, fbal):
+    n = pos.shape[0]
+    cn = kernel_norm(ndim, kid)
+    for i in prange(n):
+        xi = pos[i, 0]
+        yi = pos[i, 1]
+        zi = pos[i, 2]
+        vxi = vel[i, 0]
+        vyi = vel[i, 1]
+        vzi = vel[i, 2]
+        ih = invh[i]
+        fac = cn * ih ** (ndim + 1)
+        dv = 0.0
+        cx = 0.0
+        cy = 0.0
+        cz = 0.0
+        for k in range(offs[i], offs[i + 1]):
+            j = nbr[k]
+            if j == i:
+                continue
+            dx = min_image(xi - pos[j, 0], box[0])
+            dy = min_image(yi - pos[j, 1], box[1])
+            dz = min_image(zi - pos[j, 2], box[2])
+            r = math.sqrt(dx * dx + dy * dy + dz * dz)
+            q = r * ih
+            if q >= 1.0 or r == 0.0:
+                continue
+            F = mass[j] * fac * kernel_dshape(q, ndim, kid) / r
+            ux = vxi - vel[j, 0]
+            uy = vyi - vel[j, 1]
+            uz = vzi - vel[j, 2]
+            dv += (ux * dx + uy * dy + uz * dz) * F
+            cx += (uy * dz - uz * dy) * F
+            cy += (uz * dx - ux * dz) * F
+            cz += (ux * dy - uy * dx) * F
+        s = -1.0 / (omega[i] * rho[i]) if rho[i] > 0.0 else 0.0
+        divv[i] = s * dv
+        curlv[i] = abs(s) * math.sqrt(cx * cx + cy * cy + cz * cz)
+        den = abs(divv[i]) + curlv[i] + 1e-4 * cs[i] * 2.0 * ih
+        fbal[i] = abs(divv[i]) / den if den > 0.0 else 1.0
+
+
+@njit(parallel=True, cache=True)
+def _forces(pos, vel, mass, h, invh, rho, P, cs, omega, A, B, alpha, fbal, u, offs, nbr, ndim,
+            kid, box, visc_form, beta, cond, acc, dudt, vsig):
+    n = pos.shape[0]
+    cn = kernel_norm(ndim, kid)
+    for i in prange(n):
+        xi = pos[i, 0]
+        yi = pos[i, 1]
+        zi = pos[i, 2]
+        vxi = vel[i, 0]
+        vyi = vel[i, 1]
+        vzi = vel[i, 2]
+        ihi = invh[i]
+        faci = cn * ihi ** (ndim + 1)
+        rhoi = rho[i]
+        ci = cs[i]
+        Ai = A[i]
+        Bi = B[i]
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        du = 0.0
+        vs = ci
+        for k in range(offs[i], offs[i + 1]):
+            j = nbr[k]
+            if j == i:
+                continue
+            dx = min_image(xi - pos[j, 0], box[0])
+            dy = min_image(yi - pos[j, 1], box[1])
+            dz = min_image(zi - pos[j, 2], box[2])
+            r = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if r == 0.0:
+                continue
+            ihj = invh[j]
+            qi = r * ihi
+            qj = r * ihj
+            Fi = faci * kernel_dshape(qi, ndim, kid) if qi < 1.0 else 0.0
+            Fj = cn * ihj ** (ndim + 1) * kernel_dshape(qj, ndim, kid) if qj < 1.0 else 0.0
+            if Fi == 0.0 and Fj == 0.0:
+                continue
+            invr = 1.0 / r
+            ex = dx * invr
+            ey = dy * invr
+            ez = dz * invr
+            w = (vxi - vel[j, 0]) * ex + (vyi - vel[j, 1]) * ey + (vzi - vel[j, 2]) * ez
+            rhoj = rho[j]
+            Aj = A[j]
+            cbar = 0.5 * (ci + cs[j])
+            vsij = cbar - beta * w if w < 0.0 else cbar
+            if vsij > vs:
+                vs = vsij
+            mj = mass[j]
+            if visc_form == 0:
+                ti = Ai
+                tj = Aj
+                if w < 0.0:
+                    qf = -0.5 * 0.5 * (alpha[i] + alpha[j]) * 0.5 * (fbal[i] + fbal[j]) * vsij * w
+                    ti = Ai + qf * Bi
+                    tj = Aj + qf * B[j]
+                g = -mj * (ti * Fi + tj * Fj)
+                du += mj * ti * Fi * w
+            else:
+                g = -mj * (Ai * Fi + Aj * Fj)
+                du += mj * Ai * Fi * w
+                if w < 0.0:
+                    hb = 0.25 * (h[i] + h[j])
+                    mu = hb * w * r / (r * r + 0.01 * hb * hb)
+                    Pij = (0.5 * (fbal[i] + fbal[j]) * 0.5 * (alpha[i] + alpha[j])
+                           * (-cbar * mu + beta * mu * mu) / (0.5 * (rhoi + rhoj)))
+                    gb = 0.5 * (Fi + Fj)
+                    g -= mj * Pij * gb
+                    du += 0.5 * mj * Pij * gb * w
+            if cond > 0.0:
+                rb = 0.5 * (rhoi + rhoj)
+                vu = math.sqrt(abs(P[i] - P[j]) / rb)
+                fb = 0.5 * (Fi / omega[i] + Fj / omega[j])
+                du += mj * cond * vu * (u[i] - u[j]) * fb / rb
+            ax += g * ex
+            ay += g * ey
+            az += g * ez
+        acc[i, 0] = ax
+        acc[i, 1] = ay
+        acc[i, 2] = az
+        dudt[i] = du
+        vsig[i] = vs
+
+
+def _arr(x, n, name):
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 0:
+        return np.full(n, float(a))
+    if a.shape != (n,):
+        raise ValueError(f"{name}: expected a scalar or an array of length {n}, got shape {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, box,
+                 visc_form=0, beta=2.0, balsara=True, conductivity=0.0, u=None,
+                 neighbours=None):
+    """Hydrodynamic accelerations and du/dt (see module docstring).
+
+    Returns ``(acc (N,3), dudt (N,), vsig (N,), divv (N,), curlv (N,))``.
+    ``neighbours`` = precomputed ``(offsets, idx)`` from ``neighbours_symmetric`` (all j, i
+    included, with r_ij < max(H_i, H_j)); by default they are fetched from ``tree``.
+    """
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    vel = np.ascontiguousarray(vel, dtype=np.float64)
+    n = pos.shape[0]
+    mass = _arr(mass, n, "mass")
+    h = _arr(h, n, "h")
+    rho = _arr(rho, n, "rho")
+    P = _arr(P, n, "P")
+    cs = _arr(cs, n, "cs")
+    omega = _arr(omega, n, "omega")
+    alpha = _arr(alpha, n, "alpha")
+    boxa = _box3(box)
+    if visc_form not in (0, 1):
+        raise ValueError(f"physics.viscosity.form must be 0 (Monaghan 1997 signal velocity) or 1 "
+                         f"(Monaghan & Pongracic alpha/beta), got {visc_form!r}")
+    cond = float(conductivity)
+    if cond > 0.0 and u is None:
+        raise ValueError("artificial conductivity needs the specific internal energy u")
+    u = np.zeros(n) if u is None else _arr(u, n, "u")
+    if neighbours is None:
+        from .tree import neighbours_symmetric
+        offs, nbr = neighbours_symmetric(tree, pos, h, boxa)
+    else:
+        offs, nbr = neighbours
+    offs = np.asarray(offs, dtype=np.int64)
+    nbr = np.asarray(nbr, dtype=np.int64)
+    invh = 1.0 / h
+    divv = np.empty(n)
+    curlv = np.empty(n)
+    fbal = np.empty(n)
+    _divcurl(pos, vel, mass, invh, rho, omega, cs, offs, nbr, int(ndim), int(kid), boxa,
+             divv, curlv, fbal)
+    if not balsara:
+        fbal[:] = 1.0
+    acc = np.empty((n, 3))
+    dudt = np.empty(n)
+    vsig = np.empty(n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        A = P / (omega * rho * rho)
+        B = 1.0 / (omega * rho)
+    _forces(pos, vel, mass, h, invh, rho, P, cs, omega, A, B, alpha, fbal, u, offs, nbr,
+            int(ndim), int(kid), boxa, int(visc_form), float(beta), cond, acc, dudt, vsig)
+    return acc, dudt, vsig, divv, curlv
+
+
+def alpha_derivative(alpha, divv, h, cs, alpha_min=0.1, alpha_max=1.0, sigma=0.1):
+    """Morris & Monaghan (1997) switch: d alpha/dt = -(alpha - alpha_min)/tau
+    + max(-div v, 0) (alpha_max - alpha), tau = (H/2) / (sigma c_s) = H / (2 sigma c_s)."""
+    alpha = np.asarray(alpha, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        inv_tau = 2.0 * sigma * np.asarray(cs) / np.asarray(h)
+    src = np.maximum(-np.asarray(divv), 0.0)
+    return -(alpha - alpha_min) * inv_tau + src * (alpha_max - alpha)
+
+
+def alpha_update(alpha, divv, h, cs, dt, alpha_min=0.1, alpha_max=1.0, sigma=0.1):
+    """One implicit (backward-Euler) step of :func:`alpha_derivative`; unconditionally stable
+    and keeps alpha within [alpha_min, alpha_max]:
+    alpha' = (alpha + dt (alpha_min/tau + S alpha_max)) / (1 + dt (1/tau + S))."""
+    alpha = np.asarray(alpha, dtype=np.float64)
+    inv_tau = 2.0 * sigma * np.asarray(cs, dtype=np.float64) / np.asarray(h, dtype=np.float64)
+    S = np.maximum(-np.asarray(divv, dtype=np.float64), 0.0)
+    a = (alpha + dt * (alpha_min * inv_tau + S * alpha_max)) / (1.0 + dt * (inv_tau + S))
+    return np.clip(a, alpha_min, alpha_max)
+
+
+def courant_dt(h, vsig, courant, h_factor=0.5, per_particle=False):
+    """Signal-velocity time step dt = courant * (h_factor * H) / vsig (Monaghan 1997).
+
+    Length: h_factor * H with h_factor = 0.5, the Monaghan h of the cubic spline (support 2h),
+    used for every kernel.  Returns the minimum over particles (inf if every vsig is 0), or
+    the per-particle array with ``per_particle=True``.
+    """
+    h = np.asarray(h, dtype=np.float64)
+    v = np.asarray(vsig, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        dt = np.where(v > 0.0, courant * h_factor * h / np.where(v > 0.0, v, 1.0), np.inf)
+    if per_particle:
+        return dt
+    return float(np.min(dt)) if dt.size else np.inf
+
+
+update_alpha = alpha_update  # name used by sphsim.simulation
