@@ -90,12 +90,18 @@ def _register_optional():
         app.command("sweep", help="Parameter sweep on a Dask cluster.")(sweep_cmd)
     except ImportError:
         pass
+    from sphsim.bench_step import step_cmd
+    bench_app.command("step", help="Per-phase step timings and particle updates per second.")(step_cmd)
+    try:
+        from sphsim.tradeoff import tradeoff_cmd
+        bench_app.command("tradeoff", help="Speed-accuracy table over theta / courant / n_neighbours.")(tradeoff_cmd)
+    except ImportError:
+        pass
     try:
         from sphsim import bench
-        for name in ("gravity", "step", "tradeoff"):
-            fn = getattr(bench, f"{name}_cmd", None)
-            if fn is not None:
-                bench_app.command(name)(fn)
+        fn = getattr(bench, "gravity_cmd", None)
+        if fn is not None:
+            bench_app.command("gravity")(fn)
         sub = getattr(bench, "bench_app", None)
         if sub is not None:
             for ci in sub.registered_commands:

@@ -62,6 +62,7 @@ class Simulation:
         self.config_yaml = dump_yaml(cfg)
         self.phash = physics_hash(cfg)
         self._interrupted = False
+        self.phase_seconds: dict = {}
         self.adiabatic = cfg["physics"]["eos"]["type"] == "adiabatic"
         self.hydro = cfg["physics"]["hydro"]["enabled"]
         self.sinks_on = cfg["physics"]["sinks"]["enabled"]
@@ -283,6 +284,7 @@ class Simulation:
 
     def do_step(self, dt: float) -> None:
         g, nd = self.gas, self.ndim
+        t_int = _time.perf_counter()
         integrate.kick(g.vel, g.acc, 0.5 * dt, nd)
         if self.adiabatic and self.hydro:
             g.u += 0.5 * dt * g.dudt
@@ -297,7 +299,9 @@ class Simulation:
         upred = g.u + 0.5 * dt * g.dudt if (self.adiabatic and self.hydro) else g.u
         if self.adiabatic and self.hydro:
             upred = np.maximum(upred, 0.0)
+        t_int = _time.perf_counter() - t_int
         self.compute_forces(vel=vpred, u=upred)
+        t1 = _time.perf_counter()
         integrate.kick(g.vel, g.acc, 0.5 * dt, nd)
         if self.adiabatic and self.hydro:
             g.u += 0.5 * dt * g.dudt
@@ -311,9 +315,13 @@ class Simulation:
         self.step += 1
         self.dt_last = dt
         self.updates += g.n
+        t_int += _time.perf_counter() - t1
+        self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + t_int
         if self.sink_model is not None:
+            t1 = _time.perf_counter()
             self.gas, self.sinks, self.next_id, changed = self.sink_model.apply(
                 self.gas, self.sinks, self.next_id, self.forces, self.box)
+            self.phase_seconds["sinks"] = self.phase_seconds.get("sinks", 0.0) + _time.perf_counter() - t1
             if changed:
                 self.compute_forces()
 
