@@ -1,0 +1,56 @@
+"""Equations of state: formulae, sound speeds = sqrt(dP/drho), diagnostics energy, bad input."""
+import numpy as np
+import pytest
+
+from sphsim.physics.eos import EOS_TYPES, compute_eos, eos_id, thermal_energy_u
+
+rho = np.geomspace(1e-3, 1e3, 25)
+
+
+def test_isothermal():
+    P, cs = compute_eos(rho, None, EOS_TYPES["isothermal"], cs0=0.3)
+    assert np.allclose(P, 0.09 * rho, rtol=1e-14) and np.all(cs == 0.3)
+    assert np.allclose(thermal_energy_u(rho, None, 0, cs0=0.3), 1.5 * 0.09)
+
+
+def test_polytropic_and_sound_speed():
+    K, g = 2.0 / np.pi, 2.0
+    P, cs = compute_eos(rho, None, EOS_TYPES["polytropic"], K=K, gamma=g)
+    assert np.allclose(P, K * rho ** 2, rtol=1e-14)
+    e = 1e-6
+    Pp, _ = compute_eos(rho * (1 + e), None, 1, K=K, gamma=g)
+    Pm, _ = compute_eos(rho * (1 - e), None, 1, K=K, gamma=g)
+    assert np.allclose(cs ** 2, (Pp - Pm) / (2 * e * rho), rtol=1e-7)
+    assert np.allclose(thermal_energy_u(rho, None, 1, K=K, gamma=g), K * rho / (g - 1))
+
+
+def test_adiabatic():
+    u = np.linspace(0.1, 3.0, rho.size)
+    P, cs = compute_eos(rho, u, EOS_TYPES["adiabatic"], gamma=5 / 3)
+    assert np.allclose(P, (2 / 3) * rho * u, rtol=1e-14)
+    assert np.allclose(cs, np.sqrt(5 / 3 * P / rho), rtol=1e-14)
+    assert np.array_equal(thermal_energy_u(rho, u, 2, gamma=5 / 3), u)
+
+
+def test_barotropic_limits_and_sound_speed():
+    cs0, rc, g = 0.2, 1.0, 7 / 5
+    P, cs = compute_eos(rho, None, EOS_TYPES["barotropic"], gamma=g, cs0=cs0, rho_crit=rc)
+    lo = rho < 1e-2 * rc
+    assert np.allclose(P[lo], cs0 ** 2 * rho[lo], rtol=0.2)           # isothermal below rho_crit
+    hi = rho > 1e2 * rc
+    assert np.allclose(P[hi] / rho[hi] ** g, cs0 ** 2 / rc ** (g - 1), rtol=0.2)  # ~ rho^gamma above
+    e = 1e-6
+    Pp, _ = compute_eos(rho * (1 + e), None, 3, gamma=g, cs0=cs0, rho_crit=rc)
+    Pm, _ = compute_eos(rho * (1 - e), None, 3, gamma=g, cs0=cs0, rho_crit=rc)
+    assert np.allclose(cs ** 2, (Pp - Pm) / (2 * e * rho), rtol=1e-6)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="physics.eos.type"):
+        eos_id("vanderwaals")
+    with pytest.raises(ValueError, match="gamma"):
+        compute_eos(rho, rho, 2, gamma=1.0)
+    with pytest.raises(ValueError, match="cs0"):
+        compute_eos(rho, None, 0, cs0=0.0)
+    with pytest.raises(ValueError, match="rho_crit"):
+        compute_eos(rho, None, 3, rho_crit=-1.0)
