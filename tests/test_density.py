@@ -1,0 +1,159 @@
+"""Adaptive-h density summation (Price 2012 sec. 4): lattices, grad-h term, edge cases."""
+import math
+
+import numpy as np
+import pytest
+
+from sphsim.physics.density import compute_density
+from sphsim.physics.kernels import KERNELS, eta_for, kernel_w
+from sphsim.physics.tree import build_tree
+
+
+def cubic_lattice(n1, ndim, L=1.0):
+    x = (np.arange(n1) + 0.5) * L / n1
+    g = np.meshgrid(*([x] * ndim), indexing="ij")
+    pos = np.zeros((n1 ** ndim, 3))
+    for k in range(ndim):
+        pos[:, k] = g[k].ravel()
+    return pos
+
+
+def hex_lattice(nx, ny):
+    """2D hexagonal lattice filling a periodic box (1, ny * sqrt(3)/2 / nx)."""
+    dx = 1.0 / nx
+    dy = dx * math.sqrt(3) / 2
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    pos = np.zeros((nx * ny, 3))
+    pos[:, 0] = ((i + 0.5 * (j % 2) + 0.25) * dx).ravel()
+    pos[:, 1] = ((j + 0.5) * dy).ravel()
+    return pos, np.array([1.0, ny * dy, 0.0])
+
+
+def run(pos, mass, ndim, kid, nn, box, h=None, **kw):
+    tree = build_tree(pos, mass, ndim)
+    h0 = np.zeros(len(mass)) if h is None else h
+    return compute_density(tree, pos, mass, h0, ndim, kid, nn, np.asarray(box, float), **kw)
+
+
+@pytest.mark.parametrize("kid,nn", [(0, 58), (1, 100), (2, 150), (3, 100)])
+def test_cubic_lattice_3d_exact_density(kid, nn):
+    pos = cubic_lattice(16, 3)
+    n = len(pos)
+    m = np.full(n, 2.0 / n)                      # rho = 2
+    h, rho, om, nneigh = run(pos, m, 3, kid, nn, [1.0, 1.0, 1.0])
+    assert np.all(np.abs(rho / 2.0 - 1.0) < 5e-3)
+    eta = eta_for(nn, 3)
+    assert np.all(np.abs(h / (eta * (m / rho) ** (1 / 3)) - 1.0) < 2e-4)
+    assert np.all(np.abs(nneigh - nn) < 0.35 * nn)
+    assert np.all((om > 0.5) & (om < 1.5))
+
+
+def test_hex_lattice_2d():
+    pos, box = hex_lattice(40, 46)
+    n = len(pos)
+    m = np.full(n, box[0] * box[1] / n)          # rho = 1
+    for kid, nn in ((0, 20), (1, 40), (3, 40)):
+        h, rho, om, nneigh = run(pos, m, 2, kid, nn, box)
+        assert np.all(np.abs(rho - 1.0) < 5e-3), kid
+        assert np.all(np.abs(h / (eta_for(nn, 2) * np.sqrt(m / rho)) - 1) < 2e-4)
+        assert np.all(pos[:, 2] == 0.0)
+
+
+def test_open_lattice_interior_and_bad_initial_guess():
+    """Open boundaries: interior exact; convergence from a far too large and too small guess."""
+    pos = cubic_lattice(14, 3)
+    n = len(pos)
+    m = np.full(n, 1.0 / n)
+    c = np.all(np.abs(pos - 0.5) < 0.25, axis=1)
+    eta = eta_for(58, 3)
+    for h0 in (np.full(n, 1.0), np.full(n, 1e-3), np.zeros(n)):
+        h, rho, om, _ = run(pos, m, 3, 0, 58, [0, 0, 0], h=h0)
+        assert np.all(np.abs(rho[c] - 1.0) < 5e-3)
+        assert np.all(np.abs(h / (eta * (m / rho) ** (1 / 3)) - 1.0) < 2e-4)
+        assert np.all(np.isfinite(om))
+
+
+def test_clustered_distribution_converges():
+    rng = np.random.default_rng(3)
+    n = 3000
+    r = 1.0 / np.sqrt(rng.uniform(0.02, 1.0, n) ** (-2.0 / 3.0) - 1.0)   # Plummer radii
+    v = rng.normal(size=(n, 3))
+    pos = v / np.linalg.norm(v, axis=1)[:, None] * r[:, None]
+    m = np.full(n, 1.0 / n)
+    h, rho, om, nneigh = run(pos, m, 3, 0, 50, [0, 0, 0])
+    eta = eta_for(50, 3)
+    rel = np.abs(h / (eta * (m / rho) ** (1 / 3)) - 1.0)
+    assert np.all(rel < 2e-4)
+    assert 40 < np.median(nneigh) < 65
+    assert np.all(np.isfinite(rho)) and np.all(om > 0)
+
+
+def test_omega_matches_finite_difference():
+    """Omega = 1 + H/(d rho) d rho_sum/dH (Price 2012 eq. 31) vs a centred difference."""
+    rng = np.random.default_rng(7)
+    for ndim, nn, box in ((3, 58, [1, 1, 1]), (2, 20, [1, 1, 0])):
+        pos = cubic_lattice(12 if ndim == 3 else 30, ndim)
+        pos[:, :ndim] += rng.normal(scale=0.15 / (12 if ndim == 3 else 30), size=(len(pos), ndim))
+        pos[:, :ndim] %= 1.0
+        n = len(pos)
+        m = np.full(n, 1.0 / n)
+        h, rho, om, _ = run(pos, m, ndim, 0, nn, box)
+        e = 1e-5
+        _, rp, _, _ = run(pos, m, ndim, 0, nn, box, h=h * (1 + e), adaptive=False)
+        _, rm, _, _ = run(pos, m, ndim, 0, nn, box, h=h * (1 - e), adaptive=False)
+        om_fd = 1.0 + h / (ndim * rho) * (rp - rm) / (2 * e * h)
+        assert np.max(np.abs(om - om_fd)) < 1e-5
+        assert np.std(om) > 1e-3          # the test is not trivially Omega = 1
+
+
+def test_fixed_h_mode():
+    pos = cubic_lattice(10, 3)
+    n = len(pos)
+    m = np.full(n, 1.0 / n)
+    H = np.full(n, 0.25)
+    h, rho, om, nneigh = run(pos, m, 3, 0, 58, [1, 1, 1], h=H, adaptive=False)
+    assert np.array_equal(h, H) and np.all(om == 1.0)
+    assert np.all(np.abs(rho - 1.0) < 1e-2)
+
+
+def test_single_isolated_particle():
+    m = np.array([0.5])
+    for box in ([0, 0, 0], [1, 1, 1]):
+        h, rho, om, nneigh = run(np.zeros((1, 3)), m, 3, 0, 58, box)
+        assert np.isfinite(h[0]) and h[0] > 0 and np.isfinite(rho[0])
+        assert rho[0] == pytest.approx(0.5 * kernel_w(0.0, 3, 0) / h[0] ** 3)
+        assert om[0] == 1.0 and nneigh[0] == 1
+    # periodic: capped at half the box (minimum image)
+    assert h[0] == pytest.approx(0.5)
+
+
+def test_fewer_particles_than_neighbours_and_far_outlier():
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(-1, 1, size=(5, 3))
+    h, rho, om, nneigh = run(pos, np.ones(5), 3, 0, 58, [0, 0, 0])
+    assert np.all(np.isfinite(h)) and np.all(np.isfinite(rho)) and np.all(rho > 0)
+    assert np.all(h <= 2 * np.ptp(pos, axis=0).max() * (1 + 1e-12))
+    # a lone particle far from a cluster finds its neighbours in the cluster
+    cl = cubic_lattice(8, 3) - 0.5
+    pos = np.vstack([cl, [[50.0, 0, 0]]])
+    m = np.full(len(pos), 1.0 / len(cl))
+    h, rho, om, nneigh = run(pos, m, 3, 0, 58, [0, 0, 0])
+    assert np.all(np.isfinite(rho)) and np.all(np.isfinite(om))
+    assert h[-1] > 49.0 and nneigh[-1] > 58   # kernel-weighted count: many far, light weights
+
+
+def test_exact_duplicates():
+    pos = cubic_lattice(10, 3)
+    pos2 = np.vstack([pos, pos])                 # every site doubly occupied
+    n = len(pos2)
+    m = np.full(n, 1.0 / n)
+    h, rho, om, nneigh = run(pos2, m, 3, 0, 58, [1, 1, 1])
+    assert np.all(np.isfinite(h)) and np.all(np.isfinite(om))
+    assert np.all(np.abs(rho - 1.0) < 1e-2)
+    assert np.array_equal(h[: n // 2], h[n // 2:])
+
+
+def test_too_few_neighbours_is_value_error():
+    pos = cubic_lattice(5, 3)
+    with pytest.raises(ValueError, match="n_neighbours"):
+        run(pos, np.ones(len(pos)), 3, 0, 8, [1, 1, 1])
