@@ -430,7 +430,7 @@ def potential_energy_direct(pos: np.ndarray, mass: np.ndarray, G: float, eps: fl
     return -G * tot
 
 
-def make_gas(pos, vel, mass, u, ctx, box=None, h=None):
+def make_gas(pos, vel, mass, u, ctx, box=None, h=None, remove_bulk=True):
     """Finish a gas set-up: z = 0 in 2D, centre of mass at rest (at the origin unless
     periodic), an initial support-radius guess, and a ParticleState."""
     from sphsim.state import ParticleState
@@ -444,7 +444,7 @@ def make_gas(pos, vel, mass, u, ctx, box=None, h=None):
         vel[:, 2] = 0.0
     if box is None:
         recentre(pos, vel, mass, ndim)
-    else:  # periodic: only remove the bulk velocity
+    elif remove_bulk:  # periodic: only remove the bulk velocity
         vel[:, :ndim] -= (mass[:, None] * vel[:, :ndim]).sum(axis=0) / mass.sum()
     if h is None:
         h = smoothing_guess(pos, n_neighbours(ctx, 50.0 if ndim == 3 else 20.0), ndim, box)
