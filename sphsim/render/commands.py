@@ -1,0 +1,122 @@
+"""Typer commands ``render``, ``movie`` and ``plot`` (registered by sphsim/cli.py).
+
+Bad input (missing, truncated or non-snapshot file, bad option value) prints one paragraph
+naming the file or option and the fix to stderr and exits with status 2, never a traceback.
+"""
+from __future__ import annotations
+
+import sys
+from typing import Optional
+
+import typer
+from typing import Annotated
+
+from sphsim.io.snapshot import SnapshotError
+
+
+def _fail(cmd: str, err: Exception) -> None:
+    msg = str(err).strip() or type(err).__name__
+    if isinstance(err, SnapshotError):
+        msg += ". Check the path, or re-run `sphsim run` to rewrite the snapshot."
+    typer.echo(f"sphsim {cmd}: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _run(cmd: str, fn):
+    try:
+        return fn()
+    except typer.Exit:
+        raise
+    except KeyboardInterrupt:
+        typer.echo(f"sphsim {cmd}: interrupted", err=True)
+        raise typer.Exit(130)
+    except (ValueError, SnapshotError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
+        _fail(cmd, e)
+
+
+def _opts(mode, quantity, resolution, width, center, axis, rotate, zoom_to, cmap, vmin, vmax, jobs, data):
+    from sphsim.render.frames import RenderOptions
+    return RenderOptions(mode=mode.lower(), quantity=None if quantity is None else quantity.lower(),
+                         resolution=resolution, width=width, center=center, axis=axis.lower(),
+                         rotate=rotate, zoom_to=zoom_to, cmap=cmap, vmin=vmin, vmax=vmax, jobs=jobs, data=data)
+
+
+MODE = typer.Option("--mode", help="projection (column density through the kernel) | slice | particles (the seed's discs)")
+QUANT = typer.Option("--quantity", help="column_density | density | temperature | pressure | speed "
+                     "(default: column_density for projection, density otherwise)")
+RES = typer.Option("--resolution", help="pixels on the image's longer side")
+WIDTH = typer.Option("--width", help="image width in the run's length unit (default: fits the first snapshot)")
+CENTER = typer.Option("--center", help="X,Y,Z | densest | com | sink (the last three follow the gas)")
+AXIS = typer.Option("--axis", help="line of sight: x | y | z")
+CMAP = typer.Option("--cmap", help="matplotlib colour map (gray, inferno, hot, ...) or 'seed' (red to yellow)")
+VMIN = typer.Option("--vmin", help="colour-bar minimum in its units (<= 0 selects a linear scale)")
+VMAX = typer.Option("--vmax", help="colour-bar maximum in its units")
+JOBS = typer.Option("--jobs", help="frames rendered in parallel processes")
+DATA = typer.Option("--data", help="also write frame_NNNN.npz (image, extent, time) in the run's units")
+ROT = typer.Option("--rotate", help="degrees about the image's vertical axis; A0:A1 spins over the frames")
+ZOOM = typer.Option("--zoom-to", help="width on the last frame; the width changes geometrically from --width")
+
+
+def render_cmd(
+    path: Annotated[str, typer.Argument(metavar="DIR_OR_SNAPSHOT", help="run directory or snapshot file")],
+    out: Annotated[Optional[str], typer.Option("--out", help="frames directory (default DIR/frames)")] = None,
+    mode: Annotated[str, MODE] = "projection",
+    quantity: Annotated[Optional[str], QUANT] = None,
+    resolution: Annotated[int, RES] = 512,
+    width: Annotated[Optional[float], WIDTH] = None,
+    center: Annotated[str, CENTER] = "com",
+    axis: Annotated[str, AXIS] = "z",
+    cmap: Annotated[Optional[str], CMAP] = None,
+    vmin: Annotated[Optional[float], VMIN] = None,
+    vmax: Annotated[Optional[float], VMAX] = None,
+    jobs: Annotated[int, JOBS] = 1,
+    data: Annotated[bool, DATA] = False,
+    rotate: Annotated[Optional[str], ROT] = None,
+    zoom_to: Annotated[Optional[float], ZOOM] = None,
+):
+    """Render one PNG per snapshot (frame_NNNN.png) with colour bar, scale bar and time label."""
+    def go():
+        from sphsim.render.frames import render
+        opts = _opts(mode, quantity, resolution, width, center, axis, rotate, zoom_to, cmap, vmin, vmax, jobs, data)
+        frames = render(path, out, opts, progress=sys.stderr.isatty())
+        typer.echo(f"wrote {len(frames)} frame(s) to {frames[0].rsplit('/', 1)[0] if frames else out}")
+    _run("render", go)
+
+
+def movie_cmd(
+    path: Annotated[str, typer.Argument(metavar="DIR", help="run directory")],
+    out: Annotated[Optional[str], typer.Option("--out", help="MP4 file (default DIR/movie.mp4)")] = None,
+    fps: Annotated[float, typer.Option("--fps", help="frames per second")] = 12.0,
+    mode: Annotated[str, MODE] = "projection",
+    quantity: Annotated[Optional[str], QUANT] = None,
+    resolution: Annotated[int, RES] = 512,
+    width: Annotated[Optional[float], WIDTH] = None,
+    center: Annotated[str, CENTER] = "com",
+    axis: Annotated[str, AXIS] = "z",
+    cmap: Annotated[Optional[str], CMAP] = None,
+    vmin: Annotated[Optional[float], VMIN] = None,
+    vmax: Annotated[Optional[float], VMAX] = None,
+    jobs: Annotated[int, JOBS] = 1,
+    data: Annotated[bool, DATA] = False,
+    rotate: Annotated[Optional[str], ROT] = None,
+    zoom_to: Annotated[Optional[float], ZOOM] = None,
+):
+    """Render the missing frames of DIR, then encode them into an H.264 MP4 (yuv420p)."""
+    def go():
+        from sphsim.render.movie import make_movie
+        opts = _opts(mode, quantity, resolution, width, center, axis, rotate, zoom_to, cmap, vmin, vmax, jobs, data)
+        mp4 = make_movie(path, out, fps, opts, progress=sys.stderr.isatty())
+        typer.echo(f"wrote {mp4}")
+    _run("movie", go)
+
+
+def plot_cmd(
+    path: Annotated[str, typer.Argument(metavar="DIR", help="run directory (diagnostics.csv) or sweep directory (summary.csv)")],
+):
+    """PNG plots of DIR/diagnostics.csv (energies, conservation errors, time step, sinks) into DIR/plots/."""
+    def go():
+        from sphsim.render.plot import plot_dir
+        pngs = plot_dir(path)
+        for p in pngs:
+            typer.echo(f"wrote {p}")
+    _run("plot", go)

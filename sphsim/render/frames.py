@@ -1,0 +1,504 @@
+"""Frames: one PNG per snapshot (and optional ``.npz`` data), with fixed colour limits.
+
+Pipeline per snapshot: read -> camera view -> map (projection, slice or particle discs,
+:mod:`sphsim.render.interpolate` / :mod:`sphsim.render.particles`) -> PNG with colour bar,
+scale bar, time label and sink markers.
+
+* Maps are computed in the run's units (column density in mass/length^2); the ``.npz``
+  holds exactly that. The PNG shows them in physical units where the run has them
+  (g cm^-2 and g cm^-3, or Msun pc^-2 and Msun pc^-3 for pc/kpc runs; K; km/s; dyn cm^-2),
+  and ``--vmin/--vmax`` are read in the colour bar's units.
+* Colour limits are the same for every frame of a run (no flicker): unless given, they come
+  from a sample of snapshots that always includes the first and the last (at most 5, evenly
+  spaced): vmax = the largest 99.9th percentile and vmin = the smallest 1st percentile of
+  the positive pixels, floored at vmax * 1e-6 (particles mode: the min and max particle
+  density). The scale is logarithmic unless ``--vmin`` is <= 0.
+* ``--jobs N`` renders frames in N processes (each running Numba with cores/N threads).
+"""
+from __future__ import annotations
+
+import glob
+import math
+import os
+import re
+from dataclasses import dataclass, field, replace
+from typing import Optional
+
+import numpy as np
+
+from sphsim.io.snapshot import SnapshotError, read_snapshot
+from sphsim.render import interpolate as interp
+from sphsim.render.camera import Camera, View, make_camera
+from sphsim.render.particles import SEED_CMAP, disc_map, seed_colormap
+from sphsim.units import K_BOLTZMANN, LENGTH, M_PROTON, MASS, TIME
+
+MODES = ("projection", "slice", "particles")
+QUANTITIES = ("column_density", "density", "temperature", "pressure", "speed")
+PC = LENGTH["pc"]
+YR = TIME["yr"]
+DEFAULT_MU = 2.38   # mean molecular weight for temperature labels when the config has none
+
+
+@dataclass
+class RenderOptions:
+    mode: str = "projection"
+    quantity: Optional[str] = None
+    resolution: int = 512
+    width: Optional[float] = None
+    center: str = "com"
+    axis: str = "z"
+    rotate: Optional[str] = None
+    zoom_to: Optional[float] = None
+    cmap: Optional[str] = None
+    vmin: Optional[float] = None
+    vmax: Optional[float] = None
+    jobs: int = 1
+    data: bool = False
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"--mode '{self.mode}' is not valid: use one of {', '.join(MODES)}")
+        if self.quantity is None:
+            self.quantity = "column_density" if self.mode == "projection" else "density"
+        if self.quantity not in QUANTITIES:
+            raise ValueError(f"--quantity '{self.quantity}' is not valid: use one of {', '.join(QUANTITIES)}")
+        if self.mode == "slice" and self.quantity == "column_density":
+            raise ValueError("--quantity column_density is a projection: with --mode slice use "
+                             "--quantity density (or --mode projection)")
+        if self.mode == "particles" and self.quantity not in ("column_density", "density"):
+            raise ValueError("--mode particles colours discs by density, as the seed did: drop "
+                             f"--quantity {self.quantity} (or use --mode projection/slice)")
+        if self.mode == "particles":
+            self.quantity = "density"
+        if int(self.resolution) < 16 or int(self.resolution) > 16384:
+            raise ValueError(f"--resolution {self.resolution} is not valid: give a pixel count between 16 and 16384")
+        if int(self.jobs) < 1:
+            raise ValueError(f"--jobs {self.jobs} is not valid: give at least 1")
+        for name, v in (("--vmin", self.vmin), ("--vmax", self.vmax)):
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"{name} {v} is not a finite number")
+        if self.vmin is not None and self.vmax is not None and not self.vmax > self.vmin:
+            raise ValueError(f"--vmax {self.vmax} must be larger than --vmin {self.vmin}")
+        if self.vmax is not None and self.vmax <= 0 and self.vmin is None:
+            raise ValueError(f"--vmax {self.vmax} <= 0 needs an explicit --vmin below it (linear scale)")
+        if self.cmap is not None:
+            get_cmap(self.cmap)
+
+    @property
+    def log(self) -> bool:
+        return not (self.vmin is not None and self.vmin <= 0)
+
+
+def get_cmap(name: Optional[str], mode: str = "projection"):
+    import matplotlib
+    if name is None:
+        name = SEED_CMAP if mode == "particles" else "inferno"
+    if name == SEED_CMAP:
+        return seed_colormap()
+    try:
+        cmap = matplotlib.colormaps[name]
+    except KeyError:
+        raise ValueError(f"--cmap '{name}' is not a matplotlib colour map: try gray, inferno, hot, "
+                         f"magma, viridis or {SEED_CMAP} (red to yellow)")
+    return cmap.with_extremes(bad=cmap(0.0))
+
+
+# ------------------------------------------------------------------ run directories
+_NUM = re.compile(r"(\d+)(?=\D*$)")
+
+
+def find_snapshots(path: str) -> list[str]:
+    """Snapshot files of ``path``: a snapshot file itself, a run directory (its
+    ``snapshots/snapshot_*.hdf5``) or a directory of ``*.hdf5`` files; sorted by number."""
+    if not os.path.exists(path):
+        raise SnapshotError(f"'{path}' does not exist: give a run directory (holding snapshots/) or a snapshot file")
+    if os.path.isfile(path):
+        return [path]
+    sub = os.path.join(path, "snapshots")
+    files = sorted(glob.glob(os.path.join(sub, "snapshot_*.hdf5")))
+    if not files:
+        files = sorted(glob.glob(os.path.join(path, "*.hdf5")) + glob.glob(os.path.join(path, "*.h5")))
+    if not files:
+        raise SnapshotError(f"'{path}' holds no snapshots (expected {sub}/snapshot_NNNN.hdf5): run "
+                            f"`sphsim run` first or point to a snapshot file")
+
+    def key(p):
+        m = _NUM.search(os.path.splitext(os.path.basename(p))[0])
+        return (int(m.group(1)) if m else -1, p)
+    return sorted(files, key=key)
+
+
+def frame_numbers(files: list[str]) -> list[int]:
+    """Frame number of each snapshot: the number in its name (snapshot_0007 -> 7) when those
+    are unique, else its position."""
+    nums = []
+    for p in files:
+        m = _NUM.search(os.path.splitext(os.path.basename(p))[0])
+        nums.append(int(m.group(1)) if m else -1)
+    if len(set(nums)) != len(nums) or min(nums) < 0:
+        nums = list(range(len(files)))
+    return nums
+
+
+def default_frames_dir(path: str) -> str:
+    if os.path.isdir(path):
+        return os.path.join(path, "frames")
+    d = os.path.dirname(os.path.abspath(path))
+    if os.path.basename(d) == "snapshots":
+        d = os.path.dirname(d)
+    return os.path.join(d, "frames")
+
+
+def frame_path(out_dir: str, num: int, ext: str = "png") -> str:
+    return os.path.join(out_dir, f"frame_{num:04d}.{ext}")
+
+
+# ------------------------------------------------------------------------- quantities
+def _gamma_mu(snap):
+    gamma, mu = 5.0 / 3.0, DEFAULT_MU
+    if snap.config_yaml:
+        try:
+            import yaml
+            cfg = yaml.safe_load(snap.config_yaml) or {}
+            eos = ((cfg.get("physics") or {}).get("eos") or {})
+            gamma = float(eos.get("gamma", gamma))
+            mu = float(eos.get("mu", mu))
+        except Exception:
+            pass
+    return gamma, mu
+
+
+def particle_values(snap, quantity: str) -> np.ndarray:
+    """Per-particle values of ``quantity`` in the run's units (temperature: K in physical
+    units, ``(gamma - 1) u`` = P/rho in code units)."""
+    g = snap.gas
+    if quantity in ("density", "column_density"):
+        return g.rho
+    if quantity == "pressure":
+        return g.P
+    if quantity == "speed":
+        return np.sqrt(np.sum(g.vel ** 2, axis=1))
+    if quantity == "temperature":
+        gamma, mu = _gamma_mu(snap)
+        t = (gamma - 1.0) * g.u
+        if not snap.units.is_code:
+            t = t * snap.units.U_v ** 2 * mu * M_PROTON / K_BOLTZMANN
+        return t
+    raise ValueError(f"unknown quantity {quantity}")
+
+
+def display_units(units, quantity: str, mode: str, ndim: int):
+    """(factor, label): display value = factor * map value in the run's units."""
+    names = {"column_density": "column density", "density": "density", "temperature": "temperature",
+             "pressure": "pressure", "speed": "speed"}
+    qname = names[quantity]
+    if mode == "projection" and quantity != "column_density":
+        qname = f"density-weighted {qname}"
+    surface = quantity == "column_density" or (ndim == 2 and quantity == "density")
+    if ndim == 2 and quantity == "column_density":
+        qname = "surface density"
+    if units.is_code:
+        return 1.0, f"{qname} [code units]"
+    big = units.length in ("pc", "kpc")
+    if quantity in ("column_density", "density"):
+        if surface:
+            if big:
+                return units.U_M / units.U_L ** 2 / (MASS["msun"] / PC ** 2), f"{qname} [M$_\\odot$ pc$^{{-2}}$]"
+            return units.U_M / units.U_L ** 2, f"{qname} [g cm$^{{-2}}$]"
+        if big:
+            return units.U_M / units.U_L ** 3 / (MASS["msun"] / PC ** 3), f"{qname} [M$_\\odot$ pc$^{{-3}}$]"
+        return units.U_M / units.U_L ** 3, f"{qname} [g cm$^{{-3}}$]"
+    if quantity == "temperature":
+        return 1.0, f"{qname} [K]"
+    if quantity == "speed":
+        return units.U_v / 1e5, f"{qname} [km s$^{{-1}}$]"
+    if quantity == "pressure":
+        return units.U_M / (units.U_L * units.U_t ** 2), f"{qname} [dyn cm$^{{-2}}$]"
+    return 1.0, qname
+
+
+def compute_map(snap, view: View, opts: RenderOptions):
+    """The map of one snapshot: ``(image, extent_in_image_plane)`` in the run's units."""
+    g = snap.gas
+    u, v, d = view.project(g.pos)
+    ext = view.extent
+    q = opts.quantity
+    kernel = snap.kernel if snap.kernel.lower() in interp.kernel_names() else "cubic_spline"
+    ndim = 2 if snap.ndim == 2 else 3
+    if opts.mode == "particles":
+        img, _, ext = disc_map(u, v, d, g.h, g.rho, ext, opts.resolution)
+    elif ndim == 2:  # 2D runs: the 2D kernel gives surface density directly (any mode)
+        vals = None if q in ("column_density", "density") else particle_values(snap, q)
+        img, ext = interp.project(u, v, g.h, g.mass, ext, opts.resolution, values=vals,
+                                  kernel=kernel, ndim=2)
+    elif opts.mode == "projection":
+        vals = None if q == "column_density" else particle_values(snap, q)
+        img, ext = interp.project(u, v, g.h, g.mass, ext, opts.resolution, values=vals,
+                                  kernel=kernel, ndim=3)
+    else:
+        vals = None if q == "density" else particle_values(snap, q)
+        img, ext = interp.slice_(u, v, d, g.h, g.mass, g.rho, ext, opts.resolution, values=vals,
+                                 kernel=kernel, ndim=3)
+    cu, cv = float(view.center @ view.e[0]), float(view.center @ view.e[1])
+    ext_abs = (cu + ext[0], cu + ext[1], cv + ext[2], cv + ext[3])
+    return img, ext_abs
+
+
+# --------------------------------------------------------------------- colour limits
+def auto_limits(maps_and_snaps, opts: RenderOptions, factor: float):
+    """(vmin, vmax) in display units from sample maps, per the module docstring."""
+    his, los = [], []
+    for img, snap in maps_and_snaps:
+        if opts.mode == "particles":
+            vals = snap.gas.rho[snap.gas.rho > 0] * factor
+            if vals.size:
+                his.append(vals.max())
+                los.append(vals.min())
+            continue
+        pos = img[img > 0] * factor
+        if pos.size:
+            his.append(np.percentile(pos, 99.9))
+            los.append(np.percentile(pos, 1.0))
+    if not his:
+        return 1e-3, 1.0
+    vmax = float(max(his))
+    vmin = float(min(los))
+    vmin = max(vmin, vmax * 1e-6)
+    if not vmax > vmin:
+        vmin, vmax = vmax / 10.0 if vmax > 0 else 0.1, vmax if vmax > 0 else 1.0
+    return vmin, vmax
+
+
+def sample_indices(n: int, k: int = 5) -> list[int]:
+    if n <= k:
+        return list(range(n))
+    return sorted({int(round(i * (n - 1) / (k - 1))) for i in range(k)})
+
+
+# ------------------------------------------------------------------------- drawing
+def _nice(x: float) -> float:
+    if x <= 0:
+        return 1.0
+    e = math.floor(math.log10(x))
+    for m in (5, 2, 1):
+        if m * 10 ** e <= x:
+            return m * 10 ** e
+    return 10 ** e
+
+
+def scale_bar(width_run: float, units):
+    """(length in run units, label) of a scale bar about a fifth of the image width."""
+    target = width_run / 5.0
+    if units.is_code:
+        L = _nice(target)
+        return L, f"{L:g}"
+    cm = target * units.U_L
+    if cm < 0.2 * PC:
+        unit, f = "au", LENGTH["au"]
+    elif cm < 2000 * PC:
+        unit, f = "pc", PC
+    else:
+        unit, f = "kpc", LENGTH["kpc"]
+    L = _nice(cm / f)
+    return L * f / units.U_L, f"{L:g} {unit}"
+
+
+def time_label(t: float, units) -> str:
+    if units.is_code:
+        return f"t = {t:.4g}"
+    yr = t * units.U_t / YR
+    if abs(yr) < 1e3:
+        return f"t = {yr:.4g} yr"
+    if abs(yr) < 1e6:
+        return f"t = {yr / 1e3:.4g} kyr"
+    return f"t = {yr / 1e6:.4g} Myr"
+
+
+def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, limits, factor, label):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm, Normalize
+
+    ny, nx = img.shape
+    dpi = 100
+    cbar_px = max(120, int(0.24 * ny))
+    W = nx + cbar_px
+    W += W % 2
+    H = ny + (ny % 2)
+    fig = plt.figure(figsize=(W / dpi, H / dpi), dpi=dpi, facecolor="black")
+    ax = fig.add_axes([0, 0, nx / W, ny / H])
+    vmin, vmax = limits
+    shown = img * factor
+    cmap = get_cmap(opts.cmap, opts.mode)
+    if opts.log:
+        norm = LogNorm(vmin=vmin, vmax=vmax, clip=True)
+        shown = np.where(shown > 0, shown, np.nan) if opts.mode == "particles" else np.maximum(shown, vmin * 1e-3)
+    else:
+        norm = Normalize(vmin=vmin, vmax=vmax, clip=True)
+        if opts.mode == "particles":
+            shown = np.where(shown > 0, shown, np.nan)
+    if opts.mode == "particles":
+        cmap = cmap.with_extremes(bad=(0, 0, 0))
+    im = ax.imshow(shown, origin="lower", extent=extent, cmap=cmap, norm=norm, interpolation="nearest",
+                   aspect="equal")
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_axis_off()
+    fs = max(8.0, ny / 45.0)
+    # sinks
+    if snap.sinks.n:
+        su, sv, _ = view.project(snap.sinks.pos)
+        cu, cv = float(view.center @ view.e[0]), float(view.center @ view.e[1])
+        su, sv = su + cu, sv + cv
+        ins = (su > extent[0]) & (su < extent[1]) & (sv > extent[2]) & (sv < extent[3])
+        if np.any(ins):
+            ax.scatter(su[ins], sv[ins], s=(fs * 0.9) ** 2, marker="o", facecolors="none",
+                       edgecolors="cyan", linewidths=1.2, zorder=5)
+            ax.scatter(su[ins], sv[ins], s=4, c="cyan", zorder=6)
+    # time label and scale bar
+    txt = dict(color="white", fontsize=fs, transform=ax.transAxes)
+    ax.text(0.03, 0.96, time_label(snap.time, snap.units), va="top", ha="left", **txt)
+    L, lab = scale_bar(extent[1] - extent[0], snap.units)
+    x0 = extent[0] + 0.05 * (extent[1] - extent[0])
+    y0 = extent[2] + 0.05 * (extent[3] - extent[2])
+    ax.plot([x0, x0 + L], [y0, y0], color="white", lw=2, solid_capstyle="butt", zorder=7)
+    ax.text(x0 + 0.5 * L, y0 + 0.015 * (extent[3] - extent[2]), lab, color="white", fontsize=fs,
+            ha="center", va="bottom", zorder=7)
+    # colour bar
+    cax = fig.add_axes([(nx + 0.12 * cbar_px) / W, 0.08, 0.12 * cbar_px / W, 0.84])
+    cb = fig.colorbar(im, cax=cax)
+    cb.set_label(label, color="white", fontsize=fs)
+    cb.ax.tick_params(colors="white", labelsize=fs * 0.85)
+    cb.outline.set_edgecolor("white")
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=dpi, facecolor="black")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------- rendering
+@dataclass
+class Plan:
+    files: list
+    nums: list
+    out_dir: str
+    camera: Camera
+    opts: RenderOptions
+    limits: tuple
+    factor: float
+    label: str
+    n: int = field(default=0)
+
+
+def _fix_vmin_vmax(opts, auto):
+    vmin = opts.vmin if opts.vmin is not None else auto[0]
+    vmax = opts.vmax if opts.vmax is not None else auto[1]
+    if not vmax > vmin:
+        if opts.vmax is not None:
+            vmin = vmax / 1e3 if opts.log else vmax - 1.0
+        else:
+            vmax = vmin * 1e3 if opts.log else vmin + 1.0
+    return float(vmin), float(vmax)
+
+
+def plan_render(path: str, out_dir: Optional[str], opts: RenderOptions, only: Optional[list] = None) -> Plan:
+    """Validate the input and options and fix camera width and colour limits for the run.
+
+    ``only``: indices of the frames that will be rendered (limits still use the whole run).
+    """
+    opts.validate()
+    files = find_snapshots(path)
+    nums = frame_numbers(files)
+    first = read_snapshot(files[0])
+    cam = make_camera(opts.center, opts.width, opts.axis, opts.rotate, opts.zoom_to)
+    cam.validate(first.ndim)
+    cam.setup(first)
+    n = len(files)
+    factor, label = display_units(first.units, opts.quantity, opts.mode, first.ndim)
+    auto = (1e-3, 1.0)
+    need_auto = opts.vmin is None or opts.vmax is None
+    if need_auto and (only is None or len(only) > 0):
+        samples = []
+        for k in sample_indices(n):
+            snap = first if k == 0 else read_snapshot(files[k])
+            img = None
+            if opts.mode != "particles":
+                img, _ = compute_map(snap, cam.view(snap, k, n), opts)
+            samples.append((img, snap))
+        auto = auto_limits(samples, opts, factor)
+    limits = _fix_vmin_vmax(opts, auto)
+    return Plan(files=files, nums=nums, out_dir=out_dir or default_frames_dir(path), camera=cam, opts=opts,
+                limits=limits, factor=factor, label=label, n=n)
+
+
+def render_one(plan: Plan, k: int) -> str:
+    snap = read_snapshot(plan.files[k])
+    view = plan.camera.view(snap, k, plan.n)
+    img, ext = compute_map(snap, view, plan.opts)
+    png = frame_path(plan.out_dir, plan.nums[k])
+    draw_frame(png, img, ext, snap, view, plan.opts, plan.limits, plan.factor, plan.label)
+    if plan.opts.data:
+        npz = frame_path(plan.out_dir, plan.nums[k], "npz")
+        tmp = npz + ".tmp.npz"
+        np.savez_compressed(tmp, image=img, extent=np.asarray(ext, dtype=np.float64), time=float(snap.time),
+                            mode=plan.opts.mode, quantity=plan.opts.quantity, units=snap.units.label(
+                                "column_density" if plan.opts.quantity == "column_density" else "density"))
+        os.replace(tmp, npz)
+    return png
+
+
+def _worker_init(threads: int):
+    import numba
+    numba.set_num_threads(max(1, threads))
+
+
+def _worker(args):
+    plan, k = args
+    return render_one(plan, k)
+
+
+def render_frames(plan: Plan, indices: Optional[list] = None, jobs: int = 1, progress: bool = True) -> list[str]:
+    """Render frames ``indices`` (default all) of ``plan``; returns the PNG paths."""
+    os.makedirs(plan.out_dir, exist_ok=True)
+    idx = list(range(plan.n)) if indices is None else list(indices)
+    if not idx:
+        return []
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    console = Console(stderr=True)
+    out = []
+    with Progress(TextColumn("rendering"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console, disable=not progress, transient=False) as bar:
+        task = bar.add_task("frames", total=len(idx))
+        jobs = max(1, min(int(jobs), len(idx)))
+        if jobs == 1:
+            for k in idx:
+                out.append(render_one(plan, k))
+                bar.advance(task)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+            threads = max(1, (os.cpu_count() or 1) // jobs)
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
+                                     initializer=_worker_init, initargs=(threads,)) as ex:
+                for png in ex.map(_worker, [(plan, k) for k in idx]):
+                    out.append(png)
+                    bar.advance(task)
+    return out
+
+
+def render(path: str, out_dir: Optional[str] = None, opts: Optional[RenderOptions] = None,
+           missing_only: bool = False, progress: bool = True) -> list[str]:
+    """Render every snapshot of ``path`` (or only those without a PNG when ``missing_only``)."""
+    opts = opts or RenderOptions()
+    files = find_snapshots(path)
+    out = out_dir or default_frames_dir(path)
+    todo = None
+    if missing_only:
+        nums = frame_numbers(files)
+        todo = [k for k, nm in enumerate(nums) if not os.path.exists(frame_path(out, nm))
+                or (opts.data and not os.path.exists(frame_path(out, nm, "npz")))]
+    plan = plan_render(path, out, opts, only=todo)
+    render_frames(plan, todo, jobs=opts.jobs, progress=progress)
+    return [frame_path(plan.out_dir, nm) for nm in plan.nums]

@@ -1,0 +1,207 @@
+"""``sphsim plot DIR``: PNG plots of a run's diagnostics.csv (and of a sweep's summary.csv).
+
+Run directory (DIR/diagnostics.csv, columns per INTERFACE.md), written to DIR/plots/:
+
+* ``energy.png``   e_kin, e_therm, e_pot, e_tot vs time, and the relative energy error
+  ``|E(t) - E(0)| / |E(0)|`` (log scale);
+* ``momentum.png`` linear momentum error ``|p(t) - p(0)| / (M v_scale)`` with
+  ``v_scale = sqrt(2 max(e_kin) / M)`` (or 1 when nothing moves), and angular momentum error
+  ``|L(t) - L(0)| / |L(0)|`` (absolute when L(0) = 0);
+* ``timestep.png`` dt vs time; ``sinks.png`` n_sink vs time.
+
+Sweep directory (DIR/summary.csv): ``sweep_<metric>.png`` for energy_error, wall_s and
+n_sink vs the first grid key, one line per value of the second key if any.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import os
+
+import numpy as np
+
+DIAG_COLUMNS = ("step", "time", "dt", "n_gas", "n_sink", "mass", "e_kin", "e_therm", "e_pot", "e_tot",
+                "px", "py", "pz", "lx", "ly", "lz", "wall_s")
+SUMMARY_TAIL = ("status", "wall_s", "time", "steps", "energy_error", "n_sink")
+
+
+def read_diagnostics(path: str) -> dict:
+    """Columns of diagnostics.csv as float arrays; ValueError naming the file if malformed."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except OSError as e:
+        raise ValueError(f"cannot read '{path}': {e}")
+    if not rows:
+        raise ValueError(f"'{path}' is empty: it should start with the header {','.join(DIAG_COLUMNS)}")
+    head = [h.strip() for h in rows[0]]
+    missing = [c for c in ("time", "dt", "e_kin", "e_therm", "e_pot", "e_tot") if c not in head]
+    if missing:
+        raise ValueError(f"'{path}' lacks the column(s) {', '.join(missing)}: it should have the header "
+                         f"{','.join(DIAG_COLUMNS)}")
+    body = [r for r in rows[1:] if r and len(r) >= len(head)]
+    if not body:
+        raise ValueError(f"'{path}' has a header but no complete data rows: let the run write at least one step")
+    out = {}
+    for j, name in enumerate(head):
+        try:
+            out[name] = np.array([float(r[j]) for r in body])
+        except ValueError:
+            out[name] = np.array([r[j] for r in body])
+    return out
+
+
+def _fig(n=1, h=3.2):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axs = plt.subplots(n, 1, figsize=(7, h * n), sharex=True, squeeze=False)
+    return plt, fig, axs[:, 0]
+
+
+def _save(plt, fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _pos(a):
+    """Values for a log axis: zeros shown at the smallest positive value / 10."""
+    a = np.abs(np.asarray(a, dtype=np.float64))
+    p = a[a > 0]
+    floor = p.min() / 10 if p.size else 1e-16
+    return np.maximum(a, floor)
+
+
+def conservation_errors(d: dict) -> dict:
+    """Relative energy, linear and angular momentum errors vs time (see module docstring)."""
+    E = d["e_tot"]
+    E0 = E[0]
+    dE = np.abs(E - E0) / (abs(E0) if E0 != 0 else max(np.max(np.abs(E)), 1e-300))
+    res = {"energy": dE}
+    if all(k in d for k in ("px", "py", "pz")):
+        p = np.stack([d["px"], d["py"], d["pz"]], axis=1)
+        M = d["mass"] if "mass" in d else np.ones_like(E)
+        ek = float(np.max(d["e_kin"])) if "e_kin" in d else 0.0
+        vs = math.sqrt(2 * ek / M[0]) if ek > 0 and M[0] > 0 else 1.0
+        res["momentum"] = np.linalg.norm(p - p[0], axis=1) / (M[0] * vs if M[0] > 0 else 1.0)
+    if all(k in d for k in ("lx", "ly", "lz")):
+        L = np.stack([d["lx"], d["ly"], d["lz"]], axis=1)
+        L0 = np.linalg.norm(L[0])
+        res["angular_momentum"] = np.linalg.norm(L - L[0], axis=1) / (L0 if L0 > 0 else 1.0)
+        res["angular_momentum_relative"] = L0 > 0
+    return res
+
+
+def plot_diagnostics(csv_path: str, out_dir: str) -> list[str]:
+    d = read_diagnostics(csv_path)
+    os.makedirs(out_dir, exist_ok=True)
+    t = d["time"]
+    err = conservation_errors(d)
+    pngs = []
+    plt, fig, (a0, a1) = _fig(2)
+    for k, style in (("e_kin", "-"), ("e_therm", "-"), ("e_pot", "-"), ("e_tot", "k-")):
+        a0.plot(t, d[k], style, label=k)
+    a0.set_ylabel("energy")
+    a0.legend(loc="best", fontsize=8)
+    a1.semilogy(t, _pos(err["energy"]))
+    a1.set_ylabel("|E - E0| / |E0|")
+    a1.set_xlabel("time")
+    pngs.append(_save(plt, fig, os.path.join(out_dir, "energy.png")))
+    if "momentum" in err or "angular_momentum" in err:
+        plt, fig, (a0, a1) = _fig(2)
+        if "momentum" in err:
+            a0.semilogy(t, _pos(err["momentum"]))
+        a0.set_ylabel("|p - p0| / (M v)")
+        if "angular_momentum" in err:
+            a1.semilogy(t, _pos(err["angular_momentum"]))
+        a1.set_ylabel("|L - L0| / |L0|" if err.get("angular_momentum_relative", True) else "|L - L0|")
+        a1.set_xlabel("time")
+        pngs.append(_save(plt, fig, os.path.join(out_dir, "momentum.png")))
+    plt, fig, (a0,) = _fig(1)
+    dt = d["dt"]
+    (a0.semilogy if np.all(dt > 0) else a0.plot)(t, dt)
+    a0.set_ylabel("dt")
+    a0.set_xlabel("time")
+    pngs.append(_save(plt, fig, os.path.join(out_dir, "timestep.png")))
+    if "n_sink" in d:
+        plt, fig, (a0,) = _fig(1)
+        a0.step(t, d["n_sink"], where="post")
+        a0.set_ylabel("number of sinks")
+        a0.set_xlabel("time")
+        pngs.append(_save(plt, fig, os.path.join(out_dir, "sinks.png")))
+    return pngs
+
+
+def _num(s):
+    try:
+        return float(s)
+    except (TypeError, ValueError):
+        return None
+
+
+def plot_summary(csv_path: str, out_dir: str) -> list[str]:
+    try:
+        with open(csv_path, newline="") as f:
+            rows = list(csv.DictReader(f))
+            fields = list(rows[0].keys()) if rows else []
+    except OSError as e:
+        raise ValueError(f"cannot read '{csv_path}': {e}")
+    if not rows or "status" not in fields:
+        raise ValueError(f"'{csv_path}' is not a sweep summary: it needs the grid keys, then "
+                         f"{','.join(SUMMARY_TAIL)}")
+    keys = fields[: fields.index("status")]
+    if not keys:
+        raise ValueError(f"'{csv_path}' has no grid-key columns before 'status'")
+    os.makedirs(out_dir, exist_ok=True)
+    x_key = keys[0]
+    g_key = keys[1] if len(keys) > 1 else None
+    pngs = []
+    for metric in ("energy_error", "wall_s", "n_sink"):
+        if metric not in fields:
+            continue
+        groups = {}
+        for r in rows:
+            x, y = _num(r[x_key]), _num(r[metric])
+            if x is None or y is None:
+                continue
+            groups.setdefault(r[g_key] if g_key else "", []).append((x, y))
+        if not groups:
+            continue
+        plt, fig, (ax,) = _fig(1, 3.6)
+        for g, pts in sorted(groups.items()):
+            pts.sort()
+            xs, ys = zip(*pts)
+            ax.plot(xs, np.abs(ys) if metric == "energy_error" else ys, "o-",
+                    label=f"{g_key}={g}" if g_key else None)
+        if metric in ("energy_error", "wall_s") and all(abs(y) > 0 for pts in groups.values() for _, y in pts):
+            ax.set_yscale("log")
+        xs_all = [x for pts in groups.values() for x, _ in pts]
+        if min(xs_all) > 0 and max(xs_all) / min(xs_all) > 50:
+            ax.set_xscale("log")
+        ax.set_xlabel(x_key)
+        ax.set_ylabel(metric)
+        if g_key:
+            ax.legend(fontsize=8)
+        pngs.append(_save(plt, fig, os.path.join(out_dir, f"sweep_{metric}.png")))
+    return pngs
+
+
+def plot_dir(path: str) -> list[str]:
+    """Plots for a run directory (diagnostics.csv) and/or a sweep directory (summary.csv)."""
+    if not os.path.isdir(path):
+        raise ValueError(f"'{path}' is not a directory: give a run directory holding diagnostics.csv "
+                         f"(or a sweep directory holding summary.csv)")
+    out = os.path.join(path, "plots")
+    diag = os.path.join(path, "diagnostics.csv")
+    summ = os.path.join(path, "summary.csv")
+    if not os.path.exists(diag) and not os.path.exists(summ):
+        raise ValueError(f"'{path}' holds neither diagnostics.csv nor summary.csv: run `sphsim run` "
+                         f"(or `sphsim sweep`) into it first")
+    pngs = []
+    if os.path.exists(diag):
+        pngs += plot_diagnostics(diag, out)
+    if os.path.exists(summ):
+        pngs += plot_summary(summ, out)
+    return pngs

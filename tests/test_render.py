@@ -1,0 +1,355 @@
+"""Tests of sphsim.render: projections, slices, particles mode, frames, movies, CLI errors."""
+from __future__ import annotations
+
+import os
+
+import numba
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from sphsim.io.snapshot import write_snapshot
+from sphsim.render import interpolate as I
+from sphsim.render.camera import basis, make_camera, parse_center, parse_rotate
+from sphsim.render.commands import movie_cmd, plot_cmd, render_cmd
+from sphsim.render.frames import RenderOptions, plan_render, scale_bar, time_label
+from sphsim.render.particles import colour, disc_map
+from sphsim.state import ParticleState, SinkState
+from sphsim.units import Units, make_units
+
+app = typer.Typer()
+app.command("render")(render_cmd)
+app.command("movie")(movie_cmd)
+app.command("plot")(plot_cmd)
+runner = CliRunner()
+
+
+# ------------------------------------------------------------------ synthetic data
+def plummer(n, seed=1, rmax=10.0):
+    """Plummer sphere M = a = 1 with H = 2.4 (m/rho)^(1/3) from the analytic density."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(0, 1, 3 * n)
+    r = 1.0 / np.sqrt(X ** (-2.0 / 3.0) - 1.0)
+    r = r[r < rmax][:n]
+    mu = rng.uniform(-1, 1, n)
+    phi = rng.uniform(0, 2 * np.pi, n)
+    s = np.sqrt(1 - mu ** 2)
+    pos = np.stack([r * s * np.cos(phi), r * s * np.sin(phi), r * mu], axis=1)
+    m = np.full(n, 1.0 / n)
+    rho = 3.0 / (4 * np.pi) * (1 + r ** 2) ** -2.5
+    H = 2.4 * (m / rho) ** (1.0 / 3.0)
+    return pos, m, rho, H
+
+
+def lattice(nx, ny, nz, spacing, rho0, hfac=2.6):
+    """Cubic lattice with cell centres in [0, n*spacing); H = hfac * spacing."""
+    g = np.stack(np.meshgrid((np.arange(nx) + 0.5) * spacing, (np.arange(ny) + 0.5) * spacing,
+                             (np.arange(nz) + 0.5) * spacing, indexing="ij"), axis=-1).reshape(-1, 3)
+    n = g.shape[0]
+    m = np.full(n, rho0 * spacing ** 3)
+    return g, m, np.full(n, rho0), np.full(n, hfac * spacing)
+
+
+def make_gas(pos, m, rho, H, u=None, vel=None):
+    n = pos.shape[0]
+    gas = ParticleState.from_arrays(pos, np.zeros((n, 3)) if vel is None else vel, m,
+                                    u=np.full(n, 1.0) if u is None else u, h=H)
+    gas.rho[:] = rho
+    gas.P[:] = (2.0 / 3.0) * rho * gas.u
+    return gas
+
+
+def write(path, gas, time=0.0, sinks=None, units=None, ndim=3):
+    write_snapshot(str(path), time, gas, sinks, units or Units(), ndim, "test", "cubic_spline", "", 0.0)
+
+
+def make_run(tmp_path, n_snap=3, n=3000, units=None, sinks=False):
+    """A run directory with n_snap snapshots of a slowly contracting Plummer sphere."""
+    d = tmp_path / "run"
+    (d / "snapshots").mkdir(parents=True)
+    pos, m, rho, H = plummer(n)
+    for k in range(n_snap):
+        f = 1.0 - 0.2 * k / max(n_snap - 1, 1)
+        s = None
+        if sinks:
+            s = SinkState.empty(0)
+            s.append([0.1, 0.0, 0.0], [0, 0, 0], 0.01, 99, 0.05)
+        write(d / "snapshots" / f"snapshot_{k:04d}.hdf5", make_gas(pos * f, m, rho / f ** 3, H * f),
+              time=0.1 * k, sinks=s, units=units)
+    return d
+
+
+# ------------------------------------------------------------------ interpolation
+def test_kernel_column_tables_normalised():
+    for k in I.kernel_names():
+        for nd in (2, 3):
+            wn, F = I.kernel_tables(k, nd)
+            u = np.linspace(0, 1, I.NTAB + 1)
+            # int_0^1 F(s) 2 pi s ds = pi int_0^1 F du
+            assert abs(np.trapezoid(F, u) * np.pi - 1) < 1e-5, (k, nd)
+    # M4: F(0) = 3 / (2 pi h^2) with h = H/2  ->  6/pi per H^2
+    assert I.kernel_tables("cubic_spline", 3)[1][0] == pytest.approx(6.0 / np.pi, rel=1e-9)
+
+
+def test_projection_conserves_mass_in_field():
+    pos, m, rho, H = plummer(20000)
+    # field holding everything: sum of pixels x pixel area = total mass
+    R = 1.01 * np.max(np.abs(pos[:, :2]) + H[:, None])
+    img, ext = I.project(pos[:, 0], pos[:, 1], H, m, (-R, R, -R, R), 200)
+    dx = (ext[1] - ext[0]) / img.shape[1]
+    assert abs(img.sum() * dx * dx - m.sum()) < 1e-6
+    # a sub-field: the gas mass whose centres lie inside it, to 1%
+    L = 1.5
+    img, ext = I.project(pos[:, 0], pos[:, 1], H, m, (-L, L, -L, L), 128)
+    dx = (ext[1] - ext[0]) / img.shape[1]
+    inside = (np.abs(pos[:, 0]) < L) & (np.abs(pos[:, 1]) < L)
+    assert abs(img.sum() * dx * dx / m[inside].sum() - 1) < 0.01
+
+
+@pytest.mark.parametrize("H", [1e-4, 0.03, 0.2, 3.0, 40.0])
+def test_projection_exact_mass_any_particle_size(H):
+    """A particle of any size deposits exactly its mass; half of it across an edge."""
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x, y = rng.uniform(-5, 5, 2)
+        img, ext = I.project([x], [y], [H], [2.0], (-100, 100, -100, 100), 50)
+        assert img.sum() * (200 / 50) ** 2 == pytest.approx(2.0, rel=1e-6)
+    # straddling the left edge of the field symmetrically: half the mass inside
+    img, ext = I.project([-100.0], [0.0], [H * 1e-3 + 5.0], [1.0], (-100, 100, -100, 100), 50)
+    assert img.sum() * 16 == pytest.approx(0.5, abs=2e-3)
+
+
+def test_uniform_slab_column_density():
+    rho0, sp, nz = 2.5, 0.1, 6
+    pos, m, rho, H = lattice(40, 40, nz, sp, rho0)
+    img, ext = I.project(pos[:, 0], pos[:, 1], H, m, (1.0, 3.0, 1.0, 3.0), 100)
+    col = rho0 * nz * sp
+    assert np.max(np.abs(img / col - 1)) < 0.01
+    # density-weighted projection of a constant equals it
+    wavg, _ = I.project(pos[:, 0], pos[:, 1], H, m, (1.0, 3.0, 1.0, 3.0), 64, values=np.full(len(m), 7.0))
+    assert np.allclose(wavg, 7.0, rtol=1e-12)
+    # same slab through the CLI path, viewed along x, in the npz
+    # (covered in test_render_writes_frames_and_data for the layout)
+
+
+def test_slice_of_uniform_box_gives_density():
+    rho0, sp = 1.7, 0.1
+    pos, m, rho, H = lattice(24, 24, 24, sp, rho0)
+    for z0 in (1.2, 1.23):
+        img, _ = I.slice_(pos[:, 0], pos[:, 1], pos[:, 2] - z0, H, m, rho, (0.8, 1.6, 0.8, 1.6), 64)
+        assert np.max(np.abs(img / rho0 - 1)) < 0.01
+    u = np.full(len(m), 3.0)
+    img, _ = I.slice_(pos[:, 0], pos[:, 1], pos[:, 2] - 1.2, H, m, rho, (0.8, 1.6, 0.8, 1.6), 32, values=u)
+    assert np.allclose(img, 3.0, rtol=1e-12)
+
+
+def test_two_d_surface_density():
+    sp, sig0 = 0.05, 0.8
+    g = np.stack(np.meshgrid((np.arange(60) + 0.5) * sp, (np.arange(60) + 0.5) * sp, indexing="ij"), -1).reshape(-1, 2)
+    m = np.full(len(g), sig0 * sp * sp)
+    img, _ = I.project(g[:, 0], g[:, 1], np.full(len(g), 2.6 * sp), m, (0.8, 2.2, 0.8, 2.2), 80, ndim=2)
+    assert np.max(np.abs(img / sig0 - 1)) < 0.01
+
+
+def test_images_identical_for_any_thread_count():
+    pos, m, rho, H = plummer(5000)
+    nt = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        a, _ = I.project(pos[:, 0], pos[:, 1], H, m, (-2, 2, -2, 2), 96, values=rho)
+        s1, _ = I.slice_(pos[:, 0], pos[:, 1], pos[:, 2], H, m, rho, (-2, 2, -2, 2), 96)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        b, _ = I.project(pos[:, 0], pos[:, 1], H, m, (-2, 2, -2, 2), 96, values=rho)
+        s2, _ = I.slice_(pos[:, 0], pos[:, 1], pos[:, 2], H, m, rho, (-2, 2, -2, 2), 96)
+    finally:
+        numba.set_num_threads(nt)
+    assert np.array_equal(a, b) and np.array_equal(s1, s2)
+
+
+def test_image_orientation_and_shape():
+    # one particle in the upper-left quadrant -> high rows (row 0 at the bottom), low columns
+    img, ext = I.project([-0.5], [0.5], [0.2], [1.0], (-1, 1, -0.5, 1), 60)
+    assert img.shape == (45, 60)
+    iy, ix = np.unravel_index(np.argmax(img), img.shape)
+    assert ix < 30 and iy > 22
+    with pytest.raises(ValueError, match="width"):
+        I.project([0.0], [0.0], [1.0], [1.0], (1, 1, 0, 1), 10)
+
+
+# ------------------------------------------------------------------ camera
+def test_camera_views():
+    assert list(parse_center("1,2,3")) == [1, 2, 3]
+    assert parse_center("Densest") == "densest"
+    with pytest.raises(ValueError, match="--center"):
+        parse_center("middle")
+    assert parse_rotate("0:90") == (0.0, 90.0)
+    with pytest.raises(ValueError, match="--rotate"):
+        parse_rotate("a:b")
+    for ax in "xyz":
+        e = basis(ax, 30.0)
+        assert np.allclose(e @ e.T, np.eye(3))
+        assert np.linalg.det(e) == pytest.approx(1.0)
+    assert np.allclose(basis("y") @ np.array([0.0, 0.0, 1.0]), [0, 1, 0])  # z is up seen along y
+    cam = make_camera("0,0,0", 8.0, "z", None, 0.5)
+
+    class S:  # minimal snapshot stand-in
+        ndim = 3
+    views = [cam.view(S, k, 5) for k in range(5)]
+    w = [v.width for v in views]
+    assert w[0] == 8.0 and w[-1] == pytest.approx(0.5)
+    assert np.allclose(np.diff(np.log(w)), np.log(0.5 / 8.0) / 4)
+
+
+def test_centre_follows_densest_and_sink(tmp_path):
+    pos, m, rho, H = plummer(2000)
+    pos = pos + np.array([5.0, -3.0, 1.0])
+    gas = make_gas(pos, m, rho, H)
+    sinks = SinkState.empty(0)
+    sinks.append([1.0, 2.0, 3.0], [0, 0, 0], 0.5, 7, 0.01)
+    sinks.append([4.0, 2.0, 3.0], [0, 0, 0], 0.8, 8, 0.01)
+    write(tmp_path / "s.hdf5", gas, sinks=sinks)
+    from sphsim.io.snapshot import read_snapshot
+    from sphsim.render.camera import find_center
+    snap = read_snapshot(str(tmp_path / "s.hdf5"))
+    assert np.allclose(find_center(snap, "densest"), pos[np.argmax(rho)])
+    assert np.allclose(find_center(snap, "sink"), [4, 2, 3])
+    com = (np.sum(m[:, None] * pos, 0) + 0.5 * np.array([1, 2, 3]) + 0.8 * np.array([4, 2, 3])) / (m.sum() + 1.3)
+    assert np.allclose(find_center(snap, "com"), com)
+
+
+# ------------------------------------------------------------------ particles mode
+def test_particles_mode_seed_colouring_and_depth_order():
+    # the seed's colour map: red at the lowest density, yellow at the highest, green rising
+    c = colour([1.0, 10.0, 100.0], 1.0, 100.0)
+    assert np.allclose(c[0, :3], [1, 0, 0], atol=1e-2)
+    assert np.allclose(c[2, :3], [1, 1, 0], atol=1e-2)
+    assert 0.4 < c[1, 1] < 0.6 and c[1, 2] == 0 and c[1, 0] == 1
+    # two overlapping discs: the nearer (larger depth) one is drawn on top
+    img, owner, ext = disc_map([0.0, 0.1], [0.0, 0.0], [0.0, 1.0], [1.0, 1.0], [5.0, 9.0], (-1, 1, -1, 1), 40)
+    assert img[20, 21] == 9.0 and owner[20, 21] == 1
+    img, owner, _ = disc_map([0.0, 0.1], [0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [5.0, 9.0], (-1, 1, -1, 1), 40)
+    assert img[20, 21] == 5.0
+    # disc radius H/2; tiny particles still show in one pixel
+    assert img[20, 20 + 12] == 0.0 and img[20, 20 + 8] > 0
+    img, _, _ = disc_map([0.33], [0.0], [0.0], [1e-6], [3.0], (-1, 1, -1, 1), 40)
+    assert np.count_nonzero(img) == 1
+
+
+def test_particles_frame_red_to_yellow(tmp_path):
+    import imageio.v2 as iio
+    # a dense clump in the lower left, a diffuse clump in the upper right
+    rng = np.random.default_rng(2)
+    a = rng.normal([-1, -1, 0], 0.1, (300, 3))
+    b = rng.normal([1, 1, 0], 0.1, (300, 3))
+    pos = np.vstack([a, b])
+    rho = np.r_[np.full(300, 100.0), np.full(300, 1.0)]
+    gas = make_gas(pos, np.full(600, 1e-3), rho, np.full(600, 0.1))
+    write(tmp_path / "snap_0000.hdf5", gas)
+    out = tmp_path / "fr"
+    r = runner.invoke(app, ["render", str(tmp_path / "snap_0000.hdf5"), "--out", str(out), "--mode", "particles",
+                            "--resolution", "100", "--width", "4", "--center", "0,0,0"])
+    assert r.exit_code == 0, r.output
+    png = iio.imread(out / "frame_0000.png")[..., :3].astype(float) / 255
+    # image occupies the left 100x100 pixels; row 0 of the PNG is the top
+    dense = png[100 - 25, 25]    # world (-1, -1)
+    thin = png[100 - 75, 75]     # world (1, 1)
+    assert np.allclose(dense, [1, 1, 0], atol=0.05)
+    assert np.allclose(thin, [1, 0, 0], atol=0.05)
+    assert np.allclose(png[50, 50], [0, 0, 0], atol=0.05)  # background black
+
+
+# ------------------------------------------------------------------ frames, CLI, movie
+def test_render_writes_frames_and_data(tmp_path):
+    d = make_run(tmp_path, n_snap=3, units=make_units({"length": "au", "mass": "msun", "time": "yr"}), sinks=True)
+    r = runner.invoke(app, ["render", str(d), "--resolution", "64", "--data", "--center", "0,0,0", "--width", "6"])
+    assert r.exit_code == 0, r.output
+    for k in range(3):
+        assert (d / "frames" / f"frame_{k:04d}.png").exists()
+        z = np.load(d / "frames" / f"frame_{k:04d}.npz")
+        assert z["image"].shape == (64, 64)
+        assert np.allclose(z["extent"], [-3, 3, -3, 3])
+        assert float(z["time"]) == pytest.approx(0.1 * k)
+        # the map is in the run's units (Msun/au^2): the field holds ~ the Plummer mass within it
+        assert 0.5 < z["image"].sum() * (6 / 64) ** 2 < 1.0
+    # colour limits are fixed for the run and cover first and last frames
+    opts = RenderOptions(resolution=64, center="0,0,0", width=6.0)
+    plan = plan_render(str(d), None, opts)
+    assert plan.limits[0] < plan.limits[1]
+    assert "g cm" in plan.label
+    # slice and a density-weighted projection of temperature, zoom and rotation
+    for extra in (["--mode", "slice"], ["--quantity", "temperature", "--rotate", "0:90", "--zoom-to", "1"],
+                  ["--mode", "projection", "--quantity", "speed", "--axis", "x", "--cmap", "gray", "--jobs", "2"]):
+        r = runner.invoke(app, ["render", str(d), "--resolution", "48", "--out", str(tmp_path / "o"), *extra])
+        assert r.exit_code == 0, (extra, r.output)
+
+
+def test_movie_frame_count_equals_snapshots(tmp_path):
+    import imageio.v2 as iio
+    d = make_run(tmp_path, n_snap=4)
+    # one frame already there: it is kept (only missing frames are rendered)
+    r = runner.invoke(app, ["render", str(d / "snapshots" / "snapshot_0001.hdf5"), "--resolution", "40"])
+    assert r.exit_code == 0, r.output
+    kept = os.path.getmtime(d / "frames" / "frame_0001.png")
+    r = runner.invoke(app, ["movie", str(d), "--resolution", "40", "--fps", "5"])
+    assert r.exit_code == 0, r.output
+    assert os.path.getmtime(d / "frames" / "frame_0001.png") == kept
+    rd = iio.get_reader(str(d / "movie.mp4"))
+    try:
+        assert rd.count_frames() == 4
+        fr = rd.get_data(0)
+        assert fr.shape[0] % 2 == 0 and fr.shape[1] % 2 == 0
+    finally:
+        rd.close()
+
+
+def test_labels():
+    au = make_units({"length": "au", "mass": "msun", "time": "yr"})
+    assert time_label(2.5e4, au) == "t = 25 kyr"
+    assert time_label(3e6, au) == "t = 3 Myr"
+    assert time_label(0.25, Units()) == "t = 0.25"
+    L, lab = scale_bar(1000.0, au)
+    assert lab == "200 au" and L == pytest.approx(200.0)
+    pc = make_units({"length": "pc", "mass": "msun", "time": "Myr"})
+    assert scale_bar(10.0, pc)[1] == "2 pc"
+    assert scale_bar(20000.0, pc)[1] == "2 kpc"
+
+
+@pytest.mark.parametrize("case", ["missing", "truncated", "not_hdf5", "no_gas", "empty_dir"])
+def test_bad_files_exit_2(tmp_path, case):
+    import h5py
+    d = make_run(tmp_path, n_snap=1, n=200)
+    f = d / "snapshots" / "snapshot_0000.hdf5"
+    target = str(f)
+    if case == "missing":
+        target = str(tmp_path / "nope.hdf5")
+    elif case == "truncated":
+        data = f.read_bytes()
+        f.write_bytes(data[: len(data) // 3])
+    elif case == "not_hdf5":
+        f.write_text("hello")
+    elif case == "no_gas":
+        with h5py.File(f, "w") as h:
+            h.create_group("Header")
+    elif case == "empty_dir":
+        target = str(tmp_path / "emptydir")
+        os.mkdir(target)
+    r = runner.invoke(app, ["render", target, "--resolution", "32"])
+    assert r.exit_code == 2
+    out = r.output
+    assert "Traceback" not in out
+    assert os.path.basename(target) in out
+
+
+@pytest.mark.parametrize("args,word", [(["--mode", "fancy"], "--mode"), (["--quantity", "mass"], "--quantity"),
+                                       (["--center", "here"], "--center"), (["--axis", "w"], "--axis"),
+                                       (["--cmap", "nosuchmap"], "--cmap"), (["--resolution", "1"], "--resolution"),
+                                       (["--width", "-1"], "--width"), (["--vmin", "5", "--vmax", "1"], "--vmax"),
+                                       (["--mode", "slice", "--quantity", "column_density"], "column_density"),
+                                       (["--rotate", "x"], "--rotate")])
+def test_bad_options_exit_2(tmp_path, args, word):
+    d = make_run(tmp_path, n_snap=1, n=200)
+    r = runner.invoke(app, ["render", str(d), "--resolution", "32", *args] if "--resolution" not in args
+                      else ["render", str(d), *args])
+    assert r.exit_code == 2, r.output
+    assert word in r.output and "Traceback" not in r.output
