@@ -1,0 +1,365 @@
+"""Sink particles (sphsim.physics.sinks): conservation through creation/accretion/merging,
+the Bate et al. (1995) creation checks, and end-to-end collapse runs."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from sphsim.physics.gravity import gravity_direct
+from sphsim.physics.sinks import SinkModel
+from sphsim.state import ParticleState, SinkState
+
+G = 1.0
+
+
+class StubForces:
+    """What SinkModel uses of the ForceCalculator: G, thermal_specific(gas), softening(gas)."""
+
+    def __init__(self, G=1.0, eps=0.01):
+        self.G = G
+        self.eps = eps
+
+    def thermal_specific(self, gas):
+        return gas.u
+
+    def softening(self, gas):
+        return np.full(gas.n, self.eps)
+
+
+def totals(gas, sinks):
+    """Mass, momentum, angular momentum (orbital + spin) and a scale for relative errors."""
+    m = np.concatenate([gas.mass, sinks.mass])
+    x = np.vstack([gas.pos, sinks.pos])
+    v = np.vstack([gas.vel, sinks.vel])
+    M = m.sum()
+    P = (m[:, None] * v).sum(axis=0)
+    L = (m[:, None] * np.cross(x, v)).sum(axis=0) + sinks.spin.sum(axis=0)
+    pscale = (m * np.linalg.norm(v, axis=1)).sum()
+    lscale = (m * np.linalg.norm(x, axis=1) * np.linalg.norm(v, axis=1)).sum() + np.abs(sinks.spin).sum()
+    return M, P, L, pscale, lscale
+
+
+def assert_conserved(before, after, tol=1e-13):
+    M0, P0, L0, ps, ls = before
+    M1, P1, L1, _, _ = after
+    assert abs(M1 - M0) <= tol * M0
+    assert np.max(np.abs(P1 - P0)) <= tol * ps
+    assert np.max(np.abs(L1 - L0)) <= tol * ls
+
+
+def make_gas(pos, vel, mass, u, rho, divv=None, eps=0.01):
+    n = pos.shape[0]
+    gas = ParticleState.from_arrays(pos, vel, mass, u=u, h=np.full(n, 0.05))
+    gas.rho[:] = rho
+    _, pot = gravity_direct(gas.pos, gas.mass, np.full(n, eps), G)
+    gas.pot[:] = pot
+    gas.divv[:] = -1.0 if divv is None else divv
+    return gas
+
+
+def clump_scene(rng, n_clump=120, r_clump=0.08, centre=(0.3, -0.2, 0.1), v_bulk=(0.4, -0.1, 0.25),
+                omega=0.0, sigma_v=0.05, u=1e-4, n_bg=200):
+    """A dense, cold, bound clump of radius r_clump (total mass 0.5) inside a sparse background."""
+    c = np.array(centre)
+    d = rng.normal(size=(n_clump, 3))
+    d *= (r_clump * rng.uniform(0, 1, n_clump) ** (1 / 3) / np.linalg.norm(d, axis=1))[:, None]
+    vel = np.array(v_bulk) + sigma_v * rng.normal(size=(n_clump, 3))
+    vel += omega * np.cross(np.array([0.0, 0.0, 1.0]), d)
+    bg = rng.uniform(-1, 1, size=(n_bg, 3))
+    bg = bg[np.linalg.norm(bg - c, axis=1) > 3 * r_clump]
+    pos = np.vstack([c + d, bg])
+    vel = np.vstack([vel, 0.2 * rng.normal(size=(bg.shape[0], 3))])
+    mass = np.concatenate([np.full(n_clump, 0.5 / n_clump), np.full(bg.shape[0], 0.5 / max(bg.shape[0], 1))])
+    rho = np.concatenate([np.full(n_clump, 1e3), np.full(bg.shape[0], 1.0)])
+    # slightly higher density towards the centre so candidates are ordered
+    rho[:n_clump] *= 1 + np.exp(-np.sum(d ** 2, axis=1) / r_clump ** 2)
+    return make_gas(pos, vel, mass, np.full(pos.shape[0], u), rho), n_clump
+
+
+CFG = dict(enabled=True, density_threshold=100.0, accretion_radius=0.1, strict=False, merge=False,
+           check_bound=True)
+
+
+# ----------------------------------------------------------------------------- creation
+def test_no_candidates_is_a_no_op():
+    rng = np.random.default_rng(0)
+    gas = make_gas(rng.uniform(-1, 1, (100, 3)), np.zeros((100, 3)), np.full(100, 0.01), np.full(100, 1.0),
+                   np.full(100, 1.0))
+    sinks = SinkState.empty(0)
+    g2, s2, nid, changed = SinkModel(CFG, G, 3).apply(gas, sinks, 500, StubForces(), np.zeros(3))
+    assert g2 is gas and s2 is sinks and nid == 500 and not changed
+
+
+def test_creation_conserves_mass_momentum_angular_momentum():
+    rng = np.random.default_rng(1)
+    gas, n_clump = clump_scene(rng, omega=2.0, sigma_v=0.01)
+    sinks = SinkState.empty(0)
+    before = totals(gas, sinks)
+    model = SinkModel(CFG, G, 3)
+    g2, s2, nid, changed = model.apply(gas, sinks, 1000, StubForces(), np.zeros(3))
+    assert changed and s2.n == 1 and nid == 1001 and int(s2.ids[0]) == 1000
+    assert s2.racc[0] == CFG["accretion_radius"]
+    # the sink took exactly the group within racc of the deepest-potential candidate
+    c = np.lexsort((gas.ids, gas.pot))
+    c = [i for i in c if gas.rho[i] > CFG["density_threshold"]][0]
+    grp = np.linalg.norm(gas.pos - gas.pos[c], axis=1) < CFG["accretion_radius"]
+    assert g2.n == gas.n - grp.sum()
+    assert s2.mass[0] == pytest.approx(gas.mass[grp].sum(), rel=1e-14)
+    assert np.allclose(s2.pos[0], (gas.mass[grp, None] * gas.pos[grp]).sum(0) / gas.mass[grp].sum(), atol=1e-14)
+    assert not np.isin(g2.ids, gas.ids[grp]).any()
+    # spin = the group's angular momentum about its centre of mass; the rotation is about z
+    m, x, v = gas.mass[grp], gas.pos[grp] - s2.pos[0], gas.vel[grp] - s2.vel[0]
+    assert np.allclose(s2.spin[0], (m[:, None] * np.cross(x, v)).sum(0), rtol=1e-12, atol=0)
+    assert s2.spin[0, 2] > 0 and abs(s2.spin[0, 2]) > 10 * abs(s2.spin[0, :2]).max()
+    assert_conserved(before, totals(g2, s2))
+
+
+def test_creation_rejects_diverging_hot_or_rotating_groups():
+    rng = np.random.default_rng(2)
+    model = SinkModel(CFG, G, 3)
+    gas, n_clump = clump_scene(rng)
+    assert model.apply(gas, SinkState.empty(0), 1, StubForces(), np.zeros(3))[1].n == 1
+    # diverging flow
+    g = gas.copy()
+    g.divv[:] = 1.0
+    assert model.apply(g, SinkState.empty(0), 1, StubForces(), np.zeros(3))[1].n == 0
+    # thermally supported: alpha = E_therm / |E_grav| > 1/2 (|E_grav| of the clump ~ G M^2 / r ~ 1)
+    g = gas.copy()
+    g.u[:] = 20.0
+    assert model.apply(g, SinkState.empty(0), 1, StubForces(), np.zeros(3))[1].n == 0
+    # ... but without the energy checks it forms
+    loose = SinkModel(dict(CFG, check_bound=False), G, 3)
+    assert loose.apply(g, SinkState.empty(0), 1, StubForces(), np.zeros(3))[1].n == 1
+    # rotationally supported (alpha + beta > 1) and unbound by fast rotation
+    g, _ = clump_scene(np.random.default_rng(2), omega=60.0)
+    assert model.apply(g, SinkState.empty(0), 1, StubForces(), np.zeros(3))[1].n == 0
+    # unbound by random motions (E_kin + E_therm + E_grav > 0)
+    g, _ = clump_scene(np.random.default_rng(2), sigma_v=5.0)
+    assert model.apply(g, SinkState.empty(0), 1, StubForces(), np.zeros(3))[1].n == 0
+
+
+def test_creation_requires_potential_minimum_and_distance_from_sinks():
+    rng = np.random.default_rng(3)
+    gas, n_clump = clump_scene(rng)
+    model = SinkModel(CFG, G, 3)
+    # only one particle, off-centre, is above the threshold: not the potential minimum
+    g = gas.copy()
+    r = np.linalg.norm(g.pos[:n_clump] - g.pos[:n_clump].mean(0), axis=1)
+    far = int(np.argmax(np.where(r < 0.06, r, 0)))
+    g.rho[:] = 1.0
+    g.rho[far] = 1e3
+    assert model.apply(g, SinkState.empty(0), 1, StubForces(), np.zeros(3))[1].n == 0
+    # a sink (unable to accrete: very light) sitting 1.5 racc away blocks creation
+    s = SinkState.empty(0)
+    s.append(gas.pos[:n_clump].mean(0) + np.array([0.15, 0, 0]), np.zeros(3), 1e-12, 7, 0.1)
+    g2, s2, nid, changed = model.apply(gas, s, 8, StubForces(), np.zeros(3))
+    assert s2.n == 1 and nid == 8
+    # ... 4 racc away it does not
+    s = SinkState.empty(0)
+    s.append(gas.pos[:n_clump].mean(0) + np.array([0.4, 0, 0]), np.zeros(3), 1e-12, 7, 0.1)
+    assert model.apply(gas, s, 8, StubForces(), np.zeros(3))[1].n == 2
+
+
+def test_two_clumps_make_two_sinks_deterministically():
+    rng = np.random.default_rng(4)
+    a, na = clump_scene(rng, centre=(0.5, 0, 0), v_bulk=(0, 0.3, 0), n_bg=0)
+    b, nb = clump_scene(rng, centre=(-0.5, 0, 0), v_bulk=(0, -0.3, 0), n_bg=0)
+    pos = np.vstack([a.pos, b.pos])
+    vel = np.vstack([a.vel, b.vel])
+    gas = make_gas(pos, vel, np.concatenate([a.mass, b.mass]), np.concatenate([a.u, b.u]),
+                   np.concatenate([a.rho, b.rho]))
+    before = totals(gas, SinkState.empty(0))
+    out1 = SinkModel(CFG, G, 3).apply(gas.copy(), SinkState.empty(0), 10, StubForces(), np.zeros(3))
+    out2 = SinkModel(CFG, G, 3).apply(gas.copy(), SinkState.empty(0), 10, StubForces(), np.zeros(3))
+    assert out1[1].n == 2 and out1[2] == 12
+    assert sorted(np.sign(out1[1].pos[:, 0])) == [-1, 1]
+    for f in SinkState.ARRAYS:
+        assert np.array_equal(getattr(out1[1], f), getattr(out2[1], f))
+    assert_conserved(before, totals(out1[0], out1[1]))
+
+
+# ----------------------------------------------------------------------------- accretion
+def accretion_scene(rng, n=400):
+    s = SinkState.empty(0)
+    s.append([0.2, 0.1, -0.3], [0.3, -0.2, 0.1], 1.0, 5, 0.1, spin=[0.01, -0.02, 0.03])
+    s.append([-0.4, 0.2, 0.3], [-0.1, 0.0, 0.2], 0.5, 6, 0.1)
+    pos = np.vstack([s.pos[0] + rng.uniform(-0.12, 0.12, (n // 2, 3)),
+                     s.pos[1] + rng.uniform(-0.12, 0.12, (n // 2, 3))])
+    vel = rng.normal(size=(n, 3)) * 2.0 + np.repeat(s.vel, n // 2, axis=0)
+    gas = make_gas(pos, vel, rng.uniform(1e-4, 1e-3, n), np.full(n, 0.1), np.full(n, 1.0))
+    return gas, s
+
+
+def test_accretion_conserves_and_picks_bound_particles():
+    rng = np.random.default_rng(5)
+    gas, s = accretion_scene(rng)
+    before = totals(gas, s)
+    g2, s2, nid, changed = SinkModel(CFG, G, 3).apply(gas, s.copy(), 7, StubForces(), np.zeros(3))
+    assert changed and nid == 7 and s2.n == 2
+    # expected accreted set, by the definition: inside racc and bound to the most-bound sink
+    e = np.full((gas.n, 2), np.inf)
+    for k in range(2):
+        r = np.linalg.norm(gas.pos - s.pos[k], axis=1)
+        w = np.linalg.norm(gas.vel - s.vel[k], axis=1)
+        ek = 0.5 * w ** 2 - G * s.mass[k] / r
+        e[:, k] = np.where((r < s.racc[k]) & (ek < 0), ek, np.inf)
+    acc = np.isfinite(e).any(axis=1)
+    assert 10 < acc.sum() < gas.n - 10
+    assert g2.n == gas.n - acc.sum()
+    assert set(g2.ids.tolist()) == set(gas.ids[~acc].tolist())
+    to = np.argmin(e, axis=1)
+    for k in range(2):
+        sel = acc & (to == k)
+        assert s2.mass[k] == pytest.approx(s.mass[k] + gas.mass[sel].sum(), rel=1e-14)
+    assert_conserved(before, totals(g2, s2))
+    # a second pass accretes what is now bound (sinks moved) and still conserves
+    g3, s3, _, _ = SinkModel(CFG, G, 3).apply(g2, s2, 7, StubForces(), np.zeros(3))
+    assert_conserved(before, totals(g3, s3))
+
+
+def test_strict_accretion_rejects_high_angular_momentum():
+    s = SinkState.empty(0)
+    s.append([0, 0, 0], [0, 0, 0], 1.0, 1, 0.1)
+    # all at r = 0.08 and bound; one radial, one on a circular orbit: j = r v_c = sqrt(G M r)
+    # which is below sqrt(G M racc) -> accreted; a third with j slightly above sqrt(G M racc)
+    # but still bound (v^2 < 2 G M / r)
+    r = 0.08
+    vc = np.sqrt(G * 1.0 / r)
+    vj = 1.05 * np.sqrt(G * 1.0 * 0.1) / r
+    assert 0.5 * vj ** 2 < G / r
+    pos = np.array([[r, 0, 0], [0, r, 0], [0, 0, r]])
+    vel = np.array([[-0.5, 0, 0], [vc, 0, 0], [0, vj, 0]])
+    gas = make_gas(pos, vel, np.full(3, 1e-3), np.zeros(3), np.ones(3))
+    g_loose = SinkModel(CFG, G, 3).apply(gas, s.copy(), 2, StubForces(), np.zeros(3))[0]
+    g_strict = SinkModel(dict(CFG, strict=True), G, 3).apply(gas, s.copy(), 2, StubForces(), np.zeros(3))[0]
+    assert g_loose.n == 0
+    assert g_strict.ids.tolist() == [2]
+
+
+def test_accretion_in_2d_keeps_the_plane():
+    rng = np.random.default_rng(6)
+    gas, s = accretion_scene(rng)
+    gas.pos[:, 2] = 0
+    gas.vel[:, 2] = 0
+    s.pos[:, 2] = 0
+    s.vel[:, 2] = 0
+    s.spin[:, :2] = 0
+    before = totals(gas, s)
+    g2, s2, _, changed = SinkModel(CFG, G, 2).apply(gas, s.copy(), 7, StubForces(), np.zeros(3))
+    assert changed
+    assert np.all(s2.pos[:, 2] == 0) and np.all(s2.vel[:, 2] == 0) and np.all(s2.spin[:, :2] == 0)
+    assert_conserved(before, totals(g2, s2))
+
+
+# ----------------------------------------------------------------------------- merging
+def test_merging_conserves_and_keeps_the_heavier_id():
+    s = SinkState.empty(0)
+    s.append([0.0, 0, 0], [0.1, 0.0, 0], 1.0, 3, 0.1, spin=[0, 0, 0.01])
+    s.append([0.05, 0.01, 0], [0.0, 0.2, 0.1], 2.0, 4, 0.08, spin=[0.02, 0, 0])
+    s.append([0.9, 0, 0], [0.0, 0.0, 0], 1.0, 5, 0.1)            # far away: stays
+    gas = make_gas(np.array([[-0.8, 0.5, 0.2]]), np.zeros((1, 3)), np.array([1e-3]), np.zeros(1), np.ones(1))
+    before = totals(gas, s)
+    no_merge = SinkModel(CFG, G, 3).apply(gas, s.copy(), 9, StubForces(), np.zeros(3))
+    assert no_merge[1].n == 3
+    g2, s2, _, changed = SinkModel(dict(CFG, merge=True), G, 3).apply(gas, s.copy(), 9, StubForces(), np.zeros(3))
+    assert changed and s2.n == 2 and s2.ids.tolist() == [4, 5]
+    assert s2.mass[0] == 3.0 and s2.racc[0] == 0.1
+    assert_conserved(before, totals(g2, s2))
+    # an unbound fly-by does not merge
+    s = SinkState.empty(0)
+    s.append([0.0, 0, 0], [0.0, 0, 0], 1e-3, 3, 0.1)
+    s.append([0.05, 0, 0], [50.0, 0, 0], 1e-3, 4, 0.1)
+    assert SinkModel(dict(CFG, merge=True), G, 3).apply(gas, s, 9, StubForces(), np.zeros(3))[1].n == 2
+
+
+def test_bad_parameters_raise():
+    with pytest.raises(ValueError, match="accretion_radius"):
+        SinkModel(dict(CFG, accretion_radius=0.0), G, 3)
+    with pytest.raises(ValueError, match="density_threshold"):
+        SinkModel(dict(CFG, density_threshold=-1.0), G, 3)
+
+
+# ----------------------------------------------------------------------------- runs
+def _run(tmp_path, name, text, max_steps=None):
+
+    from sphsim.config import load_config
+    from sphsim.simulation import Simulation
+    p = tmp_path / f"{name}.yaml"
+    p.write_text(text)
+    cfg = load_config(str(p))
+    out = str(tmp_path / name)
+    sim = Simulation(cfg, out, max_steps=max_steps, log_stdout=False)
+    res = sim.run()
+    d = np.genfromtxt(os.path.join(out, "diagnostics.csv"), delimiter=",", names=True)
+    return sim, res, d
+
+
+COLD = """
+scenario: uniform_sphere
+units: code
+initial_conditions: {{n_particles: {n}, seed: 3, internal_energy: {u}}}
+physics:
+  gravity: {{softening: 0.01}}
+  eos: {{type: adiabatic}}
+  sinks: {{enabled: true, density_threshold: {thr}, accretion_radius: 0.1}}
+time: {{t_end: {t_end}}}
+output: {{snapshot_dt: 0.2}}
+"""
+
+T_FF = np.pi / 2 * np.sqrt(1.0 / 2.0)   # 1.1107 for M = R = G = 1
+
+
+def test_cold_uniform_sphere_forms_one_central_sink(tmp_path):
+    sim, res, d = _run(tmp_path, "cold", COLD.format(n=1000, u=1e-3, thr=20.0, t_end=round(1.2 * T_FF, 4)))
+    assert res.exit_code == 0
+    assert sim.sinks.n == 1
+    assert np.linalg.norm(sim.sinks.pos[0]) < 0.1
+    t_form = d["time"][np.argmax(d["n_sink"] > 0)]
+    assert 0.7 * T_FF < t_form < 1.2 * T_FF
+    assert np.all(d["n_sink"] <= 1)
+    # conservation through creation and accretion, as the run's own diagnostics see it
+    assert np.max(np.abs(d["mass"] - d["mass"][0])) < 1e-12
+    assert sim.sinks.mass[0] > 0.1
+
+
+def test_stable_cloud_forms_no_sink(tmp_path):
+    try:
+        from sphsim.scenarios import polytrope  # noqa: F401
+        have = True
+    except ImportError:
+        have = False
+    if have:
+        text = """
+scenario: polytrope
+units: code
+initial_conditions: {n_particles: 1000, seed: 3}
+physics:
+  gravity: {softening: 0.01}
+  eos: {type: polytropic, gamma: 2.0}
+  sinks: {enabled: true, density_threshold: 2.0, accretion_radius: 0.1}
+time: {t_end: 1.0}
+output: {snapshot_dt: 0.25}
+"""
+    else:
+        # stand-in: a sphere with more thermal than gravitational energy (u = 1 >> 0.6 G M / R)
+        text = COLD.format(n=1000, u=1.0, thr=2.0, t_end=1.0)
+    sim, res, d = _run(tmp_path, "stable", text)
+    assert res.exit_code == 0
+    assert np.all(d["n_sink"] == 0)
+
+
+@pytest.mark.slow
+def test_boss_bodenheimer_forms_two_sinks(tmp_path):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg_path = os.path.join(root, "configs", "boss_bodenheimer.yaml")
+    if not os.path.exists(cfg_path):
+        pytest.skip("configs/boss_bodenheimer.yaml not there yet")
+    from sphsim.config import load_config
+    from sphsim.simulation import Simulation
+    cfg = load_config(cfg_path, sets=["physics.sinks.enabled=true"])
+    sim = Simulation(cfg, str(tmp_path / "bb"), log_stdout=False)
+    res = sim.run()
+    assert res.exit_code == 0
+    assert sim.sinks.n == 2
