@@ -1,0 +1,508 @@
+"""Self-gravity: Barnes-Hut tree walk (monopole + quadrupole) and exact direct summation.
+
+Softening (Springel 2005, MNRAS 364, 1105, eq. 4; GADGET-2): the potential of a point
+mass m is ``phi = G m W2(u) / h`` with ``h = 2.8 eps`` (``eps`` the Plummer-equivalent
+softening length), ``u = r / h`` and
+
+    W2 = 16/3 u^2 - 48/5 u^4 + 32/5 u^5 - 14/5                       0 <= u < 1/2
+    W2 = 1/(15 u) + 32/3 u^2 - 16 u^3 + 48/5 u^4 - 32/15 u^5 - 16/5  1/2 <= u < 1
+    W2 = -1/u                                                         u >= 1
+
+i.e. exactly Newtonian for r >= h. A pair (i, j) uses ``eps_ij = max(eps_i, eps_j)``.
+Coincident particles (r = 0) exert no force on each other; with eps = 0 their (infinite)
+mutual potential is skipped.
+
+Tree walk (Barnes & Hut 1986, with bucket/group walks as in Barnes 1990): targets are
+taken leaf by leaf (the Morton-ordered leaves of ``sphsim.physics.tree``); one interaction
+list is built per target leaf and evaluated for all its particles. A node is accepted as
+a multipole if
+
+    d > s l / theta + delta        and the node's box and the target leaf's box are
+                                   further apart than 2.8 max(eps_leaf, eps_node)
+
+where ``d`` is the distance from the node's centre of mass to the target leaf's bounding
+box, ``l`` the side of the node's geometric cell, ``s = 2/sqrt(3)`` (OPEN_SCALE, calibrated
+so theta = 0.7 meets rms 1e-3 / p99 6e-3 with quadrupoles) and ``delta`` the distance of
+the centre of mass from the cell centre (the Barnes-Hut safeguard, as in pytreegrav and
+GADGET's extra box test: a target inside or next to a node's box always opens it).
+Accepted nodes contribute (Hernquist 1987, eqs. 2-3 with traceless Q_ab =
+sum m (3 x_a x_b - r^2 delta_ab), x = target - com)
+
+    phi = -G M / r - G (x.Q.x) / (2 r^5)
+    a   = -G M x / r^3 + G [ Q.x / r^5 - 5 (x.Q.x) x / (2 r^7) ].
+
+2D runs use the same 1/r^2 law in the z = 0 plane. Walk and sums are in a fixed order,
+so results are identical for any number of threads.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange, get_num_threads
+
+from .tree import Tree, build_tree, check_finite, node_max, _gather
+
+H_FACTOR = 2.8  # spline support h = 2.8 eps (Springel 2005)
+
+THETA_WARN = 1.0
+# cell size used in the opening test = OPEN_SCALE x geometric side (2/sqrt(3); calibrated
+# so that theta = 0.7 meets rms <= 1e-3, p99 <= 6e-3 with quadrupoles; docs/accuracy.md)
+OPEN_SCALE = 1.1547005383792515
+
+
+def theta_warning(theta: float):
+    """Warning text for an opening angle above 1 (None when theta <= 1)."""
+    if theta is None or theta <= THETA_WARN:
+        return None
+    return (f"physics.gravity.theta = {theta:g} > 1: force errors of tens of percent on single "
+            "particles are expected (measured: at theta >= 1.4 single-particle errors reach "
+            "40-200% even with quadrupoles); see docs/accuracy.md. Use theta <= 0.7 for "
+            "quantitative work.")
+
+
+def _check_theta(theta, multipole):
+    if not (np.isfinite(theta) and theta > 0):
+        raise ValueError(f"theta must be a finite number > 0 (try 0.7), got {theta}")
+    if multipole not in (1, 2):
+        raise ValueError(f"multipole must be 1 (monopole) or 2 (quadrupole), got {multipole}")
+
+
+def _check_eps(eps, n, name="eps"):
+    e = np.ascontiguousarray(np.broadcast_to(np.asarray(eps, dtype=np.float64), (n,)))
+    if not np.all(np.isfinite(e)) or np.any(e < 0):
+        raise ValueError(f"{name} (softening) must be finite and >= 0")
+    return e
+
+
+# ----------------------------------------------------------------------------- kernels
+@njit(cache=True, inline="always")
+def _pair(r2, h):
+    """Spline-softened (fac, w): acc += m * fac * (x_j - x_i), pot += m * w (G = 1)."""
+    if r2 >= h * h:
+        rinv = 1.0 / np.sqrt(r2)
+        return rinv * rinv * rinv, -rinv
+    if r2 <= 0.0:
+        if h > 0.0:
+            return 0.0, -2.8 / h
+        return 0.0, 0.0
+    r = np.sqrt(r2)
+    hinv = 1.0 / h
+    u = r * hinv
+    h3 = hinv * hinv * hinv
+    if u < 0.5:
+        u2 = u * u
+        fac = h3 * (32.0 / 3.0 + u2 * (32.0 * u - 38.4))
+        w = hinv * (-2.8 + u2 * (16.0 / 3.0 + u2 * (6.4 * u - 9.6)))
+    else:
+        u2 = u * u
+        fac = h3 * (64.0 / 3.0 - 48.0 * u + 38.4 * u2 - 32.0 / 3.0 * u2 * u
+                    - 1.0 / 15.0 / (u2 * u))
+        w = hinv * (-3.2 + 1.0 / 15.0 / u + u2 * (32.0 / 3.0 + u * (-16.0 + u * (9.6 - 32.0 / 15.0 * u))))
+    return fac, w
+
+
+@njit(cache=True)
+def _grow_i(a, n):
+    b = np.empty(max(2 * a.shape[0], n), dtype=a.dtype)
+    b[: a.shape[0]] = a
+    return b
+
+
+@njit(cache=True)
+def _walk(g0, g1, g2, G0, G1, G2, geps, self_leaf, theta, nxt, leaf, bmin, bmax, com,
+          epsmax, centre, half, cells, leafs):
+    """Interaction lists of a target box [g, G]: accepted nodes and opened leaves."""
+    nn = nxt.shape[0]
+    nc = 0
+    nl = 0
+    nd = 0
+    itheta = 1.0 / theta
+    while nd < nn:
+        if nd != self_leaf:
+            # node box vs target box separation
+            s2 = 0.0
+            t = bmin[nd, 0] - G0
+            if t > 0.0:
+                s2 += t * t
+            t = g0 - bmax[nd, 0]
+            if t > 0.0:
+                s2 += t * t
+            t = bmin[nd, 1] - G1
+            if t > 0.0:
+                s2 += t * t
+            t = g1 - bmax[nd, 1]
+            if t > 0.0:
+                s2 += t * t
+            t = bmin[nd, 2] - G2
+            if t > 0.0:
+                s2 += t * t
+            t = g2 - bmax[nd, 2]
+            if t > 0.0:
+                s2 += t * t
+            e = geps if geps > epsmax[nd] else epsmax[nd]
+            hs = 2.8 * e
+            if s2 > 0.0 and s2 > hs * hs:
+                # distance d from com to the target box; geometric cell side l and
+                # offset delta of the com from the cell centre (as pytreegrav)
+                d2 = 0.0
+                dl2 = 0.0
+                for a in range(3):
+                    c = com[nd, a]
+                    lo = g0 if a == 0 else (g1 if a == 1 else g2)
+                    hi = G0 if a == 0 else (G1 if a == 1 else G2)
+                    if c < lo:
+                        d2 += (lo - c) * (lo - c)
+                    elif c > hi:
+                        d2 += (c - hi) * (c - hi)
+                    dc = c - centre[nd, a]
+                    dl2 += dc * dc
+                lim = OPEN_SCALE * 2.0 * half[nd] * itheta + np.sqrt(dl2)
+                lim2 = lim * lim
+                if d2 > lim2:
+                    if nc >= cells.shape[0]:
+                        cells = _grow_i(cells, nc + 1)
+                    cells[nc] = nd
+                    nc += 1
+                    nd = nxt[nd]
+                    continue
+        if leaf[nd]:
+            if nl >= leafs.shape[0]:
+                leafs = _grow_i(leafs, nl + 1)
+            leafs[nl] = nd
+            nl += 1
+            nd = nxt[nd]
+        else:
+            nd += 1
+    return cells, nc, leafs, nl
+
+
+@njit(cache=True)
+def _interact(tx, ty, tz, teps, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
+              count, mass, com, quad, multipole, ax, ay, az, ph, cbuf):
+    """Accumulate (G = 1) accelerations/potentials of nt targets from the lists."""
+    for t in range(nt):
+        ax[t] = 0.0
+        ay[t] = 0.0
+        az[t] = 0.0
+        ph[t] = 0.0
+    # pack cells contiguously
+    if cbuf.shape[0] < nc:
+        cbuf = np.empty((max(nc, 2 * cbuf.shape[0]), 10))
+    for k in range(nc):
+        nd = cells[k]
+        cbuf[k, 0] = com[nd, 0]
+        cbuf[k, 1] = com[nd, 1]
+        cbuf[k, 2] = com[nd, 2]
+        cbuf[k, 3] = mass[nd]
+        for q in range(6):
+            cbuf[k, 4 + q] = quad[nd, q]
+    for k in range(nc):
+        cx = cbuf[k, 0]
+        cy = cbuf[k, 1]
+        cz = cbuf[k, 2]
+        m = cbuf[k, 3]
+        if multipole >= 2:
+            qxx = cbuf[k, 4]
+            qyy = cbuf[k, 5]
+            qzz = cbuf[k, 6]
+            qxy = cbuf[k, 7]
+            qxz = cbuf[k, 8]
+            qyz = cbuf[k, 9]
+            for t in range(nt):
+                dx = tx[t] - cx
+                dy = ty[t] - cy
+                dz = tz[t] - cz
+                r2 = dx * dx + dy * dy + dz * dz
+                rinv2 = 1.0 / r2
+                rinv = np.sqrt(rinv2)
+                rinv3 = rinv * rinv2
+                rinv5 = rinv3 * rinv2
+                qx = qxx * dx + qxy * dy + qxz * dz
+                qy = qxy * dx + qyy * dy + qyz * dz
+                qz = qxz * dx + qyz * dy + qzz * dz
+                xqx = dx * qx + dy * qy + dz * qz
+                f = -m * rinv3 - 2.5 * xqx * rinv5 * rinv2
+                ax[t] += f * dx + qx * rinv5
+                ay[t] += f * dy + qy * rinv5
+                az[t] += f * dz + qz * rinv5
+                ph[t] -= m * rinv + 0.5 * xqx * rinv5
+        else:
+            for t in range(nt):
+                dx = tx[t] - cx
+                dy = ty[t] - cy
+                dz = tz[t] - cz
+                r2 = dx * dx + dy * dy + dz * dz
+                rinv2 = 1.0 / r2
+                rinv = np.sqrt(rinv2)
+                f = -m * rinv * rinv2
+                ax[t] += f * dx
+                ay[t] += f * dy
+                az[t] += f * dz
+                ph[t] -= m * rinv
+    for k in range(nl):
+        nd = leafs[k]
+        s = start[nd]
+        for j in range(s, s + count[nd]):
+            sx = spos[j, 0]
+            sy = spos[j, 1]
+            sz = spos[j, 2]
+            m = smass[j]
+            ej = seps[j]
+            for t in range(nt):
+                if tid[t] == j:
+                    continue
+                dx = sx - tx[t]
+                dy = sy - ty[t]
+                dz = sz - tz[t]
+                r2 = dx * dx + dy * dy + dz * dz
+                e = teps[t] if teps[t] > ej else ej
+                fac, w = _pair(r2, 2.8 * e)
+                ax[t] += m * fac * dx
+                ay[t] += m * fac * dy
+                az[t] += m * fac * dz
+                ph[t] += m * w
+    return cbuf
+
+
+@njit(cache=True, parallel=True)
+def _tree_self(spos, smass, seps, active_s, start, count, nxt, leaf, leaves, bmin, bmax,
+               centre, half, mass, com, quad, epsmax, theta, multipole, G, nthreads):
+    n = spos.shape[0]
+    acc = np.zeros((n, 3))
+    pot = np.zeros(n)
+    ngroups = leaves.shape[0]
+    nchunk = min(ngroups, 16 * nthreads)
+    for c in prange(nchunk):
+        cells = np.empty(1024, dtype=np.int64)
+        leafs = np.empty(256, dtype=np.int64)
+        cbuf = np.empty((1024, 10))
+        cap = 64
+        tx = np.empty(cap)
+        ty = np.empty(cap)
+        tz = np.empty(cap)
+        te = np.empty(cap)
+        tid = np.empty(cap, dtype=np.int64)
+        ax = np.empty(cap)
+        ay = np.empty(cap)
+        az = np.empty(cap)
+        ph = np.empty(cap)
+        for g in range(c, ngroups, nchunk):
+            L = leaves[g]
+            s = start[L]
+            cnt = count[L]
+            if cnt > cap:
+                cap = cnt
+                tx = np.empty(cap)
+                ty = np.empty(cap)
+                tz = np.empty(cap)
+                te = np.empty(cap)
+                tid = np.empty(cap, dtype=np.int64)
+                ax = np.empty(cap)
+                ay = np.empty(cap)
+                az = np.empty(cap)
+                ph = np.empty(cap)
+            nt = 0
+            for i in range(s, s + cnt):
+                if active_s[i]:
+                    tx[nt] = spos[i, 0]
+                    ty[nt] = spos[i, 1]
+                    tz[nt] = spos[i, 2]
+                    te[nt] = seps[i]
+                    tid[nt] = i
+                    nt += 1
+            if nt == 0:
+                continue
+            cells, nc, leafs, nl = _walk(bmin[L, 0], bmin[L, 1], bmin[L, 2], bmax[L, 0],
+                                         bmax[L, 1], bmax[L, 2], epsmax[L], L, theta, nxt,
+                                         leaf, bmin, bmax, com, epsmax, centre, half, cells, leafs)
+            cbuf = _interact(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps,
+                             start, count, mass, com, quad, multipole, ax, ay, az, ph, cbuf)
+            for t in range(nt):
+                i = tid[t]
+                acc[i, 0] = G * ax[t]
+                acc[i, 1] = G * ay[t]
+                acc[i, 2] = G * az[t]
+                pot[i] = G * ph[t]
+    return acc, pot
+
+
+@njit(cache=True, parallel=True)
+def _tree_points(points, peps, spos, smass, seps, start, count, nxt, leaf, bmin, bmax,
+                 centre, half, mass, com, quad, epsmax, theta, multipole, G):
+    m = points.shape[0]
+    acc = np.zeros((m, 3))
+    pot = np.zeros(m)
+    for i in prange(m):
+        cells = np.empty(1024, dtype=np.int64)
+        leafs = np.empty(256, dtype=np.int64)
+        cbuf = np.empty((1024, 10))
+        tx = np.empty(1)
+        ty = np.empty(1)
+        tz = np.empty(1)
+        te = np.empty(1)
+        tid = np.full(1, -1, dtype=np.int64)
+        ax = np.empty(1)
+        ay = np.empty(1)
+        az = np.empty(1)
+        ph = np.empty(1)
+        tx[0] = points[i, 0]
+        ty[0] = points[i, 1]
+        tz[0] = points[i, 2]
+        te[0] = peps[i]
+        cells, nc, leafs, nl = _walk(tx[0], ty[0], tz[0], tx[0], ty[0], tz[0], te[0], -1,
+                                     theta, nxt, leaf, bmin, bmax, com, epsmax, centre, half, cells, leafs)
+        _interact(tx, ty, tz, te, tid, 1, cells, nc, leafs, nl, spos, smass, seps, start,
+                  count, mass, com, quad, multipole, ax, ay, az, ph, cbuf)
+        acc[i, 0] = G * ax[0]
+        acc[i, 1] = G * ay[0]
+        acc[i, 2] = G * az[0]
+        pot[i] = G * ph[0]
+    return acc, pot
+
+
+@njit(cache=True, parallel=True)
+def _direct(pos, mass, eps, tpos, teps, tself, G):
+    """Exact softened sum over all sources for each target (skip source tself[i])."""
+    m = tpos.shape[0]
+    n = pos.shape[0]
+    acc = np.zeros((m, 3))
+    pot = np.zeros(m)
+    for i in prange(m):
+        x = tpos[i, 0]
+        y = tpos[i, 1]
+        z = tpos[i, 2]
+        ei = teps[i]
+        me = tself[i]
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        ph = 0.0
+        for j in range(n):
+            if j == me:
+                continue
+            dx = pos[j, 0] - x
+            dy = pos[j, 1] - y
+            dz = pos[j, 2] - z
+            r2 = dx * dx + dy * dy + dz * dz
+            e = ei if ei > eps[j] else eps[j]
+            fac, w = _pair(r2, 2.8 * e)
+            ax += mass[j] * fac * dx
+            ay += mass[j] * fac * dy
+            az += mass[j] * fac * dz
+            ph += mass[j] * w
+        acc[i, 0] = G * ax
+        acc[i, 1] = G * ay
+        acc[i, 2] = G * az
+        pot[i] = G * ph
+    return acc, pot
+
+
+@njit(cache=True, parallel=True)
+def _scatter_back(acc_s, pot_s, order):
+    n = order.shape[0]
+    acc = np.empty((n, 3))
+    pot = np.empty(n)
+    for k in prange(n):
+        i = order[k]
+        acc[i, 0] = acc_s[k, 0]
+        acc[i, 1] = acc_s[k, 1]
+        acc[i, 2] = acc_s[k, 2]
+        pot[i] = pot_s[k]
+    return acc, pot
+
+
+# ----------------------------------------------------------------------------- API
+def _check_pos_mass(pos, mass):
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise ValueError(f"pos must have shape (N, 3), got {pos.shape}")
+    mass = np.ascontiguousarray(np.broadcast_to(np.asarray(mass, dtype=np.float64), (pos.shape[0],)))
+    check_finite("positions", pos)
+    check_finite("masses", mass)
+    return pos, mass
+
+
+def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: int = 2,
+                 active=None):
+    """Tree self-gravity ``(acc (N, 3), pot (N,))`` of the particles the tree was built on.
+
+    ``eps``: per-particle (or scalar) Plummer-equivalent softening; ``active``: optional
+    boolean mask of targets to compute (others get zeros). Self-interaction excluded.
+    """
+    _check_theta(theta, multipole)
+    n = tree.n
+    if pos is not None and np.shape(pos)[0] != n:
+        raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
+    e = _check_eps(eps, n)
+    seps = _gather(e, tree.order)
+    epsmax = node_max(tree, seps)
+    if active is None:
+        act_s = np.ones(n, dtype=np.bool_)
+    else:
+        a = np.asarray(active, dtype=np.bool_)
+        if a.shape != (n,):
+            raise ValueError(f"active must be a boolean mask of length {n}")
+        act_s = _gather(a, tree.order)
+    acc_s, pot_s = _tree_self(tree.spos, tree.smass, seps, act_s, tree.start, tree.count,
+                              tree.next, tree.leaf, tree.leaves, tree.bmin, tree.bmax,
+                              tree.centre, tree.half, tree.mass, tree.com, tree.quad, epsmax, float(theta),
+                              int(multipole), float(G), int(get_num_threads()))
+    return _scatter_back(acc_s, pot_s, tree.order)
+
+
+def gravity_tree_at(tree: Tree, pos, mass, eps, points, eps_points, G: float, theta: float,
+                    multipole: int = 2):
+    """Tree gravity ``(acc (M, 3), pot (M,))`` of the tree's particles at arbitrary points
+    (e.g. sinks); pair softening max(eps_j, eps_point)."""
+    _check_theta(theta, multipole)
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    check_finite("points", pts)
+    pe = _check_eps(eps_points, pts.shape[0], "eps_points")
+    seps = _gather(_check_eps(eps, tree.n), tree.order)
+    epsmax = node_max(tree, seps)
+    if pts.shape[0] == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    return _tree_points(pts, pe, tree.spos, tree.smass, seps, tree.start, tree.count,
+                        tree.next, tree.leaf, tree.bmin, tree.bmax, tree.centre, tree.half,
+                        tree.mass, tree.com,
+                        tree.quad, epsmax, float(theta), int(multipole), float(G))
+
+
+def gravity_direct(pos, mass, eps, G: float, active=None):
+    """Exact O(N^2) softened self-gravity ``(acc (N, 3), pot (N,))``, self excluded."""
+    pos, mass = _check_pos_mass(pos, mass)
+    n = pos.shape[0]
+    e = _check_eps(eps, n)
+    if active is None:
+        idx = np.arange(n, dtype=np.int64)
+    else:
+        a = np.asarray(active, dtype=np.bool_)
+        if a.shape != (n,):
+            raise ValueError(f"active must be a boolean mask of length {n}")
+        idx = np.flatnonzero(a).astype(np.int64)
+    acc_t, pot_t = _direct(pos, mass, e, pos[idx], e[idx], idx, float(G))
+    acc = np.zeros((n, 3))
+    pot = np.zeros(n)
+    acc[idx] = acc_t
+    pot[idx] = pot_t
+    return acc, pot
+
+
+def gravity_direct_at(pos, mass, eps, points, eps_points, G: float):
+    """Exact softened gravity of the particles at arbitrary points ``(acc, pot)``."""
+    pos, mass = _check_pos_mass(pos, mass)
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    check_finite("points", pts)
+    e = _check_eps(eps, pos.shape[0])
+    pe = _check_eps(eps_points, pts.shape[0], "eps_points")
+    return _direct(pos, mass, e, pts, pe, np.full(pts.shape[0], -1, dtype=np.int64), float(G))
+
+
+def gravity(pos, mass, eps, G: float, ndim: int = 3, theta: float = 0.7, multipole: int = 2,
+            method: str = "tree", active=None, leaf_size: int = 16):
+    """Convenience: build a tree and evaluate (``method`` 'tree' or 'direct')."""
+    if method == "direct":
+        return gravity_direct(pos, mass, eps, G, active)
+    if method != "tree":
+        raise ValueError(f"physics.gravity.method must be 'tree' or 'direct', got {method!r}")
+    tree = build_tree(pos, mass, ndim, leaf_size=leaf_size)
+    return gravity_tree(tree, pos, mass, eps, G, theta, multipole, active)
