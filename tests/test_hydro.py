@@ -1,0 +1,251 @@
+"""Grad-h SPH forces: conservation, gradients, viscosity, switches, determinism."""
+import hashlib
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sphsim.physics.density import compute_density
+from sphsim.physics.eos import compute_eos
+from sphsim.physics.hydro import (alpha_derivative, alpha_update, courant_dt, hydro_forces,
+                                  update_alpha)
+from sphsim.physics.tree import build_tree
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def lattice(n1, ndim):
+    x = (np.arange(n1) + 0.5) / n1
+    g = np.meshgrid(*([x] * ndim), indexing="ij")
+    pos = np.zeros((n1 ** ndim, 3))
+    for k in range(ndim):
+        pos[:, k] = g[k].ravel()
+    return pos
+
+
+def setup(pos, mass, ndim, box, nn, kid=0, u=None):
+    tree = build_tree(pos, mass, ndim)
+    h, rho, om, _ = compute_density(tree, pos, mass, np.zeros(len(mass)), ndim, kid, nn, box)
+    u = np.ones(len(mass)) if u is None else u
+    P, cs = compute_eos(rho, u, 2, gamma=5 / 3)
+    return tree, h, rho, om, P, cs
+
+
+def random_gas(n, ndim, box, seed):
+    rng = np.random.default_rng(seed)
+    pos = np.zeros((n, 3))
+    pos[:, :ndim] = rng.uniform(0, 1, size=(n, ndim))
+    vel = np.zeros((n, 3))
+    vel[:, :ndim] = rng.normal(size=(n, ndim))
+    mass = rng.uniform(0.5, 1.5, n) / n
+    u = rng.uniform(0.5, 2.0, n)
+    return pos, vel, mass, u
+
+
+CASES = [(3, [0, 0, 0], 58), (3, [1, 1, 1], 58), (2, [1, 1, 0], 20)]
+
+
+@pytest.mark.parametrize("ndim,box,nn", CASES)
+@pytest.mark.parametrize("form", [0, 1])
+def test_momentum_and_energy_conservation(ndim, box, nn, form):
+    box = np.array(box, float)
+    pos, vel, mass, u = random_gas(1500 if ndim == 3 else 800, ndim, box, 11 + form)
+    tree, h, rho, om, P, cs = setup(pos, mass, ndim, box, nn, u=u)
+    alpha = np.random.default_rng(2).uniform(0.1, 1.0, len(mass))
+    acc, dudt, vsig, divv, curlv = hydro_forces(tree, pos, vel, mass, h, rho, P, cs, om, alpha,
+                                                ndim, 0, box, visc_form=form, beta=2.0,
+                                                balsara=True, conductivity=1.0, u=u)
+    scale = np.sum(mass[:, None] * np.abs(acc))
+    assert np.all(np.abs(np.sum(mass[:, None] * acc, axis=0)) < 1e-14 * scale)
+    if ndim == 2:
+        assert np.all(acc[:, 2] == 0.0)
+    # total energy rate: sum m v.a + sum m du/dt = 0 (viscous heating + conduction included)
+    pw = np.sum(mass[:, None] * vel * acc, axis=1)
+    de = np.sum(pw) + np.sum(mass * dudt)
+    assert abs(de) < 1e-12 * (np.sum(np.abs(pw)) + np.sum(np.abs(mass * dudt)))
+    assert np.all(vsig >= cs) and np.all(np.isfinite(vsig))
+
+
+def test_uniform_lattice_has_no_force():
+    pos = lattice(12, 3)
+    m = np.full(len(pos), 1.0 / len(pos))
+    box = np.ones(3)
+    tree, h, rho, om, P, cs = setup(pos, m, 3, box, 58)
+    acc, dudt, *_ = hydro_forces(tree, pos, np.zeros_like(pos), m, h, rho, P, cs, om, 1.0, 3, 0, box)
+    assert np.max(np.abs(acc)) < 1e-10 * (P[0] / (rho[0] * h[0]))
+    assert np.max(np.abs(dudt)) == 0.0
+
+
+@pytest.mark.parametrize("kid,nn", [(0, 58), (1, 100), (3, 100)])
+def test_pressure_gradient_force(kid, nn):
+    """Sinusoidal pressure on a periodic lattice: a = -grad P / rho (rho uniform)."""
+    pos = lattice(16, 3)
+    n = len(pos)
+    m = np.full(n, 1.0 / n)
+    box = np.ones(3)
+    tree = build_tree(pos, m, 3)
+    h, rho, om, _ = compute_density(tree, pos, m, np.zeros(n), 3, kid, nn, box)
+    k = 2 * math.pi
+    P = 1.0 + 0.01 * np.sin(k * pos[:, 0])
+    cs = np.ones(n)
+    acc, *_ = hydro_forces(tree, pos, np.zeros_like(pos), m, h, rho, P, cs, om, 0.0, 3, kid, box)
+    exact = -0.01 * k * np.cos(k * pos[:, 0]) / rho
+    # kernel smoothing at k H ~ 0.9 lowers the amplitude by a few per cent (second order in kH)
+    slope = np.polyfit(exact, acc[:, 0], 1)[0]
+    assert 0.94 < slope < 1.0
+    assert np.max(np.abs(acc[:, 0] - slope * exact)) < 1e-3 * 0.01 * k
+    assert np.max(np.abs(acc[:, 1:])) < 1e-10
+
+
+def test_divergence_curl_and_balsara():
+    pos = lattice(14, 3) - 0.5
+    n = len(pos)
+    m = np.full(n, 1.0 / n)
+    box = np.zeros(3)
+    tree, h, rho, om, P, cs = setup(pos, m, 3, box, 58)
+    interior = np.all(np.abs(pos) < 0.2, axis=1)
+    # compression v = -s x: div v = -3 s, curl 0, Balsara -> 1
+    vel = -0.3 * pos
+    acc, dudt, vsig, divv, curlv = hydro_forces(tree, pos, vel, m, h, rho, P, cs, om, 1.0, 3, 0, box)
+    assert np.allclose(divv[interior], -0.9, rtol=2e-3)
+    assert np.all(curlv[interior] < 1e-10)
+    assert np.all(dudt[interior] > 0)                     # compression + viscous heating
+    # shear flow v_x = s y: div v = 0, |curl v| = s
+    vel = np.zeros_like(pos)
+    vel[:, 0] = pos[:, 1]
+    Pz = np.zeros(n)                                      # only viscous heating in du/dt
+    acc_b, dudt_b, _, divv, curlv = hydro_forces(tree, pos, vel, m, h, rho, Pz, cs, om, 1.0, 3, 0,
+                                                 box, balsara=True)
+    acc_n, dudt_n, *_ = hydro_forces(tree, pos, vel, m, h, rho, Pz, cs, om, 1.0, 3, 0, box,
+                                     balsara=False)
+    assert np.all(np.abs(divv[interior]) < 1e-10)
+    assert np.allclose(curlv[interior], 1.0, rtol=2e-3)
+    # shear heating is suppressed by the Balsara switch (deep interior: all neighbours shear-only)
+    deep = np.all(np.abs(pos) < 0.1, axis=1)
+    assert np.all(dudt_n[deep] > 0)
+    assert np.all(dudt_b[deep] < 1e-6 * dudt_n[deep])
+
+
+def test_viscosity_heating_positive_and_off_when_alpha_zero():
+    pos = lattice(10, 3) - 0.5
+    n = len(pos)
+    m = np.full(n, 1.0 / n)
+    box = np.zeros(3)
+    tree, h, rho, om, P, cs = setup(pos, m, 3, box, 58)
+    vel = -pos
+    Pz = np.zeros(n)
+    for form in (0, 1):
+        _, dudt, *_ = hydro_forces(tree, pos, vel, m, h, rho, Pz, cs, om, 1.0, 3, 0, box,
+                                   visc_form=form, balsara=False)
+        assert np.all(dudt >= 0) and np.sum(dudt) > 0
+        acc, dudt, *_ = hydro_forces(tree, pos, vel, m, h, rho, Pz, cs, om, 0.0, 3, 0, box,
+                                     visc_form=form)
+        assert np.all(acc == 0.0) and np.all(dudt == 0.0)
+
+
+def test_duplicates_give_finite_forces():
+    pos = lattice(8, 3)
+    pos = np.vstack([pos, pos[:50]])
+    n = len(pos)
+    m = np.full(n, 1.0 / n)
+    box = np.ones(3)
+    vel = np.random.default_rng(0).normal(size=(n, 3))
+    tree, h, rho, om, P, cs = setup(pos, m, 3, box, 58)
+    out = hydro_forces(tree, pos, vel, m, h, rho, P, cs, om, 1.0, 3, 0, box, conductivity=1.0,
+                       u=np.ones(n))
+    for a in out:
+        assert np.all(np.isfinite(a))
+
+
+def kdk_energy_error(ndim, n1, steps, courant=0.2):
+    """Tiny KDK leapfrog (adiabatic, viscosity off) on a periodic box with a velocity field."""
+    pos = lattice(n1, ndim)
+    n = len(pos)
+    box = np.array([1.0, 1.0, 1.0 if ndim == 3 else 0.0])
+    m = np.full(n, 1.0 / n)
+    vel = np.zeros((n, 3))
+    k = 2 * math.pi
+    vel[:, 0] = 0.1 * np.sin(k * pos[:, 0]) * np.cos(k * pos[:, 1])
+    vel[:, 1] = -0.1 * np.cos(k * pos[:, 0]) * np.sin(k * pos[:, 1])
+    vel[:, 0] += 0.05 * np.sin(k * pos[:, 1])
+    u = np.full(n, 1.5)
+    nn = 58 if ndim == 3 else 20
+    h = np.zeros(n)
+
+    def force(pos, vel, u, h):
+        tree = build_tree(pos, m, ndim)
+        h, rho, om, _ = compute_density(tree, pos, m, h, ndim, 0, nn, box)
+        P, cs = compute_eos(rho, u, 2, gamma=5 / 3)
+        acc, dudt, vsig, _, _ = hydro_forces(tree, pos, vel, m, h, rho, P, cs, om, 0.0, ndim, 0, box)
+        return acc, dudt, vsig, h
+
+    def energy(vel, u):
+        return 0.5 * np.sum(m * np.sum(vel ** 2, axis=1)) + np.sum(m * u)
+
+    acc, dudt, vsig, h = force(pos, vel, u, h)
+    e0 = energy(vel, u)
+    for _ in range(steps):
+        dt = courant_dt(h, vsig, courant)
+        vel = vel + 0.5 * dt * acc
+        u = u + 0.5 * dt * dudt
+        pos = (pos + dt * vel) % np.where(box > 0, box, np.inf)
+        upred = u + 0.5 * dt * dudt
+        vpred = vel + 0.5 * dt * acc
+        acc, dudt, vsig, h = force(pos, vpred, upred, h)
+        vel = vel + 0.5 * dt * acc
+        u = u + 0.5 * dt * dudt
+    return abs(energy(vel, u) - e0) / e0, np.max(np.abs(np.sum(m[:, None] * vel, axis=0)))
+
+
+@pytest.mark.parametrize("ndim,n1", [(2, 30), (3, 10)])
+def test_adiabatic_inviscid_run_conserves_energy(ndim, n1):
+    err, p = kdk_energy_error(ndim, n1, steps=60)
+    assert err < 1e-3
+    assert p < 1e-13
+
+
+def test_alpha_switch_and_courant():
+    a = np.array([0.1, 0.5, 1.0, 0.1])
+    divv = np.array([0.0, 0.0, 0.0, -50.0])
+    h = np.ones(4)
+    cs = np.ones(4)
+    d = alpha_derivative(a, divv, h, cs, 0.1, 1.0)
+    assert d[0] == 0.0 and d[1] < 0 and d[3] > 0
+    assert d[1] == pytest.approx(-(0.5 - 0.1) * 2 * 0.1)       # tau = H / (2 * 0.1 * cs)
+    a2 = alpha_update(a, divv, h, cs, 1e3, 0.1, 1.0)
+    assert np.all((a2 >= 0.1) & (a2 <= 1.0))
+    assert a2[1] == pytest.approx(0.1, abs=1e-2) and a2[3] > 0.9
+    assert update_alpha is alpha_update
+    assert courant_dt(np.array([1.0, 2.0]), np.array([2.0, 1.0]), 0.3) == pytest.approx(0.3 * 0.5 / 2)
+    assert courant_dt(np.ones(2), np.zeros(2), 0.3) == np.inf
+
+
+SCRIPT = r"""
+import hashlib, numpy as np
+from sphsim.physics.tree import build_tree
+from sphsim.physics.density import compute_density
+from sphsim.physics.hydro import hydro_forces
+rng = np.random.default_rng(5); n = 3000
+pos = rng.uniform(0, 1, (n, 3)); vel = rng.normal(size=(n, 3)); m = np.full(n, 1.0 / n)
+box = np.ones(3); t = build_tree(pos, m, 3)
+h, rho, om, nn = compute_density(t, pos, m, np.zeros(n), 3, 0, 58, box)
+P = rho.copy(); cs = np.ones(n)
+out = hydro_forces(t, pos, vel, m, h, rho, P, cs, om, 1.0, 3, 0, box, conductivity=0.5, u=np.ones(n))
+hs = hashlib.sha256()
+for a in (h, rho, om) + tuple(out): hs.update(np.ascontiguousarray(a).tobytes())
+print(hs.hexdigest())
+"""
+
+
+def test_bitwise_independent_of_thread_count():
+    outs = []
+    for nt in ("1", "2"):
+        env = dict(os.environ, NUMBA_NUM_THREADS=nt)
+        r = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
+                           env=env, cwd=ROOT, timeout=600)
+        assert r.returncode == 0, r.stderr
+        outs.append(r.stdout.strip().splitlines()[-1])
+    assert outs[0] == outs[1]
