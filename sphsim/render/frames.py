@@ -264,8 +264,8 @@ def auto_limits(maps_and_snaps, opts: RenderOptions, factor: float):
     vmax = float(max(his))
     vmin = float(min(los))
     vmin = max(vmin, vmax * 1e-6)
-    if not vmax > vmin:
-        vmin, vmax = vmax / 10.0 if vmax > 0 else 0.1, vmax if vmax > 0 else 1.0
+    if not vmax > vmin * (1 + 1e-3):   # (nearly) uniform map: centre it in a factor-4 range
+        vmin, vmax = vmax / 2.0, vmax * 2.0
     return vmin, vmax
 
 

@@ -1,0 +1,81 @@
+"""Tests of `sphsim plot`: diagnostics.csv and sweep summary.csv to PNGs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from sphsim.render.commands import plot_cmd
+from sphsim.render.plot import DIAG_COLUMNS, conservation_errors, read_diagnostics
+
+app = typer.Typer()
+app.command("plot")(plot_cmd)
+app.command("noop")(lambda: None)  # two commands so `plot` stays a subcommand
+runner = CliRunner()
+
+
+def write_diag(path, n=50, sinks=True):
+    t = np.linspace(0, 1, n)
+    e_kin = 0.5 + 0.1 * t
+    e_pot = -1.0 - 0.1 * t
+    e_th = np.full(n, 0.2)
+    e_tot = e_kin + e_pot + e_th
+    e_tot[-1] *= 1.01  # 1% energy error at the end
+    rows = []
+    for i in range(n):
+        px = 1e-3 * t[i]          # momentum drift
+        lz = 2.0 * (1 + 1e-4 * t[i])
+        rows.append([i, t[i], 0.02 * (1 + t[i]), 1000, int(3 * t[i]) if sinks else 0, 1.0, e_kin[i], e_th[i], e_pot[i],
+                     e_tot[i], px, 0.0, 0.0, 0.0, 0.0, lz, 0.1 * i])
+    with open(path, "w") as f:
+        f.write(",".join(DIAG_COLUMNS) + "\n")
+        for r in rows:
+            f.write(",".join(str(x) for x in r) + "\n")
+
+
+def test_conservation_errors(tmp_path):
+    write_diag(tmp_path / "diagnostics.csv")
+    d = read_diagnostics(str(tmp_path / "diagnostics.csv"))
+    err = conservation_errors(d)
+    assert err["energy"][0] == 0.0
+    assert err["energy"][-1] == pytest.approx(0.01)
+    # |p - p0| / (M sqrt(2 max e_kin / M)) with M = 1, max e_kin = 0.6
+    assert err["momentum"][-1] == pytest.approx(1e-3 / np.sqrt(1.2))
+    assert err["angular_momentum"][-1] == pytest.approx(1e-4)
+
+
+def test_plot_run_dir(tmp_path):
+    write_diag(tmp_path / "diagnostics.csv")
+    r = runner.invoke(app, ["plot", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    for name in ("energy", "momentum", "timestep", "sinks"):
+        p = tmp_path / "plots" / f"{name}.png"
+        assert p.exists() and p.stat().st_size > 5000
+
+
+def test_plot_sweep_summary(tmp_path):
+    with open(tmp_path / "summary.csv", "w") as f:
+        f.write("physics.gravity.theta,physics.hydro.n_neighbours,status,wall_s,time,steps,energy_error,n_sink\n")
+        for th in (0.3, 0.5, 0.7, 1.0):
+            for nn in (32, 64):
+                f.write(f"{th},{nn},done,{10 / th},1.0,100,{1e-4 * th ** 2},0\n")
+    r = runner.invoke(app, ["plot", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "plots" / "sweep_energy_error.png").exists()
+    assert (tmp_path / "plots" / "sweep_wall_s.png").exists()
+
+
+@pytest.mark.parametrize("case", ["missing_dir", "no_csv", "bad_header", "empty"])
+def test_plot_bad_input_exit_2(tmp_path, case):
+    target = tmp_path
+    if case == "missing_dir":
+        target = tmp_path / "nope"
+    elif case == "bad_header":
+        (tmp_path / "diagnostics.csv").write_text("a,b,c\n1,2,3\n")
+    elif case == "empty":
+        (tmp_path / "diagnostics.csv").write_text("")
+    r = runner.invoke(app, ["plot", str(target)])
+    assert r.exit_code == 2, r.output
+    assert "Traceback" not in r.output
+    assert ("diagnostics.csv" in r.output) or (str(target) in r.output)
