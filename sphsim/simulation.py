@@ -310,7 +310,7 @@ class Simulation:
         if self.hydro and self.tdep_alpha:
             from sphsim.physics import hydro
             v = self.cfg["physics"]["viscosity"]
-            g.alpha = hydro.update_alpha(g.alpha, g.divv, g.h, g.cs, dt, v["alpha_min"], v["alpha_max"])
+            g.alpha = hydro.alpha_update(g.alpha, g.divv, g.h, g.cs, dt, v["alpha_min"], v["alpha_max"])
         self.t += dt
         self.step += 1
         self.dt_last = dt

@@ -223,7 +223,7 @@ def validate_particles(gas: ParticleState, path: str = "input") -> None:
     for name in ("pos", "vel", "mass", "u", "h"):
         a = getattr(gas, name)
         if not np.all(np.isfinite(a)):
-            bad = int(np.argwhere(~np.isfinite(a.reshape(a.shape[0], -1)).any(axis=1))[0, 0])
+            bad = int(np.argmax((~np.isfinite(a.reshape(a.shape[0], -1))).any(axis=1)))
             raise SnapshotError(f"'{path}': non-finite {name} for particle index {bad} (id {int(gas.ids[bad])})")
     if np.any(gas.mass <= 0):
         bad = int(np.argmax(gas.mass <= 0))
