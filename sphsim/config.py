@@ -131,6 +131,8 @@ class IntegratorCfg(_M):
     dt_min: float = Field(1e-12, gt=0, description="a step below this stops the run (exit 3)")
     timesteps: Literal["global", "individual"] = Field("global", description="global step, or individual power-of-two block steps")
     max_rungs: int = Field(12, ge=0, le=30, description="individual steps: depth of the power-of-two hierarchy")
+    min_rung: int = Field(0, ge=0, le=30, description="individual steps: every particle on at least this rung (testing)")
+    limiter: bool = Field(True, description="individual steps: Saitoh & Makino (2009) limiter, steps <= 4x neighbours'")
 
 
 class TimeCfg(_M):

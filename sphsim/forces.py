@@ -88,11 +88,16 @@ class ForceCalculator:
         return eos.thermal_energy_u(gas.rho, gas.u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
 
     # ------------------------------------------------------------------------------
-    def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None) -> None:
+    def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None, active=None) -> None:
         """Fill gas.acc, gas.dudt, gas.pot (+ rho, h, P, cs, omega, vsig, divv) and sinks.acc/pot.
 
         ``vel`` and ``u`` are the predicted velocities and energies at the force time
-        (defaults: the stored ones)."""
+        (defaults: the stored ones).  With a boolean ``active`` mask (individual time steps)
+        only the active particles' values are replaced; the others keep their last ones, and
+        the gravity walk is done for active targets only."""
+        if active is not None and not np.all(active):
+            self._compute_active(gas, sinks, vel, u, active)
+            return
         import time as _t
         vel = gas.vel if vel is None else vel
         u = gas.u if u is None else u
@@ -145,9 +150,9 @@ class ForceCalculator:
             g = self.gcfg
             if g["method"] == "tree":
                 a_g, p_g = Gm.gravity_tree(tree, gas.pos, gas.mass, eps, self.G, float(g["theta"]),
-                                           multipole=int(g["multipole"]))
+                                           multipole=int(g["multipole"]), active=self._gactive)
             else:
-                a_g, p_g = Gm.gravity_direct(gas.pos, gas.mass, eps, self.G)
+                a_g, p_g = Gm.gravity_direct(gas.pos, gas.mass, eps, self.G, active=self._gactive)
             acc += a_g
             pot += p_g
             if sinks.n:
@@ -169,8 +174,23 @@ class ForceCalculator:
             self.calls["external"] += 1
         if self.ndim == 2:
             acc[:, 2] = 0.0
+        self.tree = tree
         gas.acc = acc
         gas.pot = pot
+
+    _gactive = None
+
+    def _compute_active(self, gas, sinks, vel, u, active):
+        """Forces for the active subset: computed on a scratch copy, merged into ``gas``."""
+        scratch = gas.copy()
+        self._gactive = active
+        try:
+            self.compute(scratch, sinks, vel=vel, u=u)
+        finally:
+            self._gactive = None
+        for name in ("acc", "dudt", "pot", "h", "rho", "omega", "P", "cs", "vsig", "divv"):
+            a = getattr(gas, name)
+            a[active] = getattr(scratch, name)[active]
 
     def _sink_gravity(self, gas, sinks, eps, tree, acc, pot, Gm):
         """Sinks feel the gas (tree walk at sink positions) and everything feels the sinks (direct)."""

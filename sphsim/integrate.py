@@ -83,3 +83,53 @@ def wrap_periodic(pos, box):
                 x = pos[i, d] + 0.5 * L
                 x = x - L * np.floor(x / L)
                 pos[i, d] = x - 0.5 * L
+
+
+# ------------------------------------------------------------------ individual (block) steps
+@njit(cache=True, parallel=True)
+def kick_active(vel, acc, dt, active, ndim):
+    """v_i += dt_i a_i for the active particles (per-particle step dt_i)."""
+    n = vel.shape[0]
+    for i in prange(n):
+        if active[i]:
+            for d in range(ndim):
+                vel[i, d] += dt[i] * acc[i, d]
+
+
+def rungs_for(dts, block_dt, max_rung, min_rung=0):
+    """Smallest rung r with block_dt / 2^r <= dt_i (power-of-two hierarchy; Springel 2005, sec. 5)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.ceil(np.log2(block_dt / dts))
+    r = np.where(np.isfinite(r), r, 0.0)
+    r = np.clip(r, min_rung, max_rung).astype(np.int64)
+    # guard against rounding in log2
+    too_long = (block_dt / (2.0 ** r) > dts * (1 + 1e-12)) & (r < max_rung)
+    r[too_long] += 1
+    return r
+
+
+@njit(cache=True, parallel=True)
+def _limit_pass(rung, offs, idx, query, out, max_jump):
+    m = query.shape[0]
+    for k in prange(m):
+        i = query[k]
+        r = rung[i]
+        for p in range(offs[k], offs[k + 1]):
+            j = idx[p]
+            if rung[j] - max_jump > r:
+                r = rung[j] - max_jump
+        out[k] = r
+
+
+def limit_rungs(rung, query, offs, idx, max_jump=2, passes=2):
+    """Saitoh & Makino (2009) limiter: a particle's step is at most 2^max_jump (= 4) times its
+    neighbours' steps, i.e. rung_i >= max_j rung_j - 2 over its neighbours j.  ``query`` are the
+    particle indices whose neighbour lists (CSR ``offs``, ``idx``) are given."""
+    rung = rung.copy()
+    out = np.empty(query.shape[0], dtype=np.int64)
+    for _ in range(passes):
+        _limit_pass(rung, offs, idx, query, out, max_jump)
+        if np.array_equal(out, rung[query]):
+            break
+        rung[query] = out
+    return rung

@@ -67,6 +67,8 @@ class Simulation:
         self.hydro = cfg["physics"]["hydro"]["enabled"]
         self.sinks_on = cfg["physics"]["sinks"]["enabled"]
         self.tdep_alpha = cfg["physics"]["viscosity"]["time_dependent"]
+        self.individual = cfg["integrator"]["timesteps"] == "individual"
+        self._block_info = None
         self._prepare_dir(resume, overwrite)
         self._logf = open(os.path.join(outdir, "log.txt"), "a")
         if resume:
@@ -231,7 +233,9 @@ class Simulation:
             self.e0 = c["e_tot"]
         err = abs(c["e_tot"] - self.e0) / abs(self.e0) if self.e0 != 0 else abs(c["e_tot"])
         row = dict(step=self.step, time=self.t, dt=dt, n_gas=self.gas.n, n_sink=self.sinks.n, wall_s=self.wall(),
-                   energy_error=err, n_active=self.gas.n,
+                   energy_error=err, n_active=self.gas.n if self._block_info is None else self._block_info[0],
+                   n_substeps=1 if self._block_info is None else self._block_info[1],
+                   max_rung=0 if self._block_info is None else self._block_info[2],
                    rho_max=float(self.gas.rho.max()) if self.gas.n else 0.0,
                    h_min=float(self.gas.h.min()) if self.gas.n else 0.0)
         row.update(c)
@@ -260,8 +264,8 @@ class Simulation:
                                  f"viscosity (physics.viscosity.alpha).")
 
     # ------------------------------------------------------------------ stepping
-    def compute_forces(self, vel=None, u=None) -> None:
-        self.forces.compute(self.gas, self.sinks, vel=vel, u=u)
+    def compute_forces(self, vel=None, u=None, active=None) -> None:
+        self.forces.compute(self.gas, self.sinks, vel=vel, u=u, active=active)
 
     def choose_dt(self) -> float:
         ic = self.cfg["integrator"]
@@ -325,6 +329,129 @@ class Simulation:
             if changed:
                 self.compute_forces()
 
+    # ------------------------------------------------------------------ individual steps
+    def do_block(self, block_dt: float) -> None:
+        """One block of individual power-of-two time steps (KDK; Springel 2005 sec. 5, Quinn
+        et al. 1997).  Starts and ends with every particle synchronised.  Each particle i has a
+        rung r_i and step block_dt / 2^r_i; at each substep all particles are drifted, the ones
+        whose step ends ('active') get new forces (density, hydro, gravity for active targets),
+        their closing half kick, a new rung (longer steps only where the new step stays aligned;
+        Saitoh & Makino 2009 limiter) and their opening half kick."""
+        ic = self.cfg["integrator"]
+        g, nd = self.gas, self.ndim
+        R = int(ic["max_rungs"])
+        nt = 1 << R
+        tau = block_dt / nt
+        hyd_u = self.adiabatic and self.hydro
+        soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
+        dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic)
+        rung = integrate.rungs_for(dts, block_dt, R, int(ic["min_rung"]))
+        rung = self._limit(rung, np.arange(g.n))
+        length = np.left_shift(np.int64(1), (R - rung)).astype(np.int64)
+        tbeg = np.zeros(g.n, dtype=np.int64)
+        ssteps = integrate.sink_timesteps(self.sinks, ic["eta_accel"]) if self.sinks.n else None
+        sink_len = nt if ssteps is None else int(1 << (R - int(integrate.rungs_for(
+            np.array([ssteps.min()]), block_dt, R)[0])))
+        allmask = np.ones(g.n, dtype=np.bool_)
+        dt_i = length * tau
+        integrate.kick_active(g.vel, g.acc, 0.5 * dt_i, allmask, nd)
+        if hyd_u:
+            g.u += 0.5 * dt_i * g.dudt
+        tick, nsub, upd = 0, 0, 0
+        while tick < nt:
+            tend = tbeg + length
+            nxt = int(min(int(tend.min()), tick + sink_len))
+            dt_sub = (nxt - tick) * tau
+            if self.sinks.n:
+                integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt_sub, nd)
+            t1 = _time.perf_counter()
+            integrate.drift(g.pos, g.vel, dt_sub, nd)
+            if self.sinks.n:
+                integrate.drift(self.sinks.pos, self.sinks.vel, dt_sub, nd)
+            if np.any(self.box > 0):
+                integrate.wrap_periodic(g.pos, self.box)
+            active = tend == nxt
+            # predicted v, u at the force time: stored values are half-kicked (mid-step) ones
+            since_mid = ((nxt - tbeg) - 0.5 * length) * tau
+            vpred = g.vel + since_mid[:, None] * g.acc
+            upred = np.maximum(g.u + since_mid * g.dudt, 0.0) if hyd_u else g.u
+            self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
+            self.compute_forces(vel=vpred, u=upred, active=None if active.all() else active)
+            t1 = _time.perf_counter()
+            half = 0.5 * length * tau
+            integrate.kick_active(g.vel, g.acc, half, active, nd)
+            if hyd_u:
+                g.u[active] += half[active] * g.dudt[active]
+            if self.sinks.n:
+                integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt_sub, nd)
+            if self.hydro and self.tdep_alpha:
+                from sphsim.physics import hydro
+                v = self.cfg["physics"]["viscosity"]
+                a_new = hydro.alpha_update(g.alpha, g.divv, g.h, g.cs, 2 * half, v["alpha_min"], v["alpha_max"])
+                g.alpha[active] = a_new[active]
+            tbeg[active] = nxt
+            nact = int(active.sum())
+            upd += nact
+            nsub += 1
+            if nxt < nt:
+                idx = np.flatnonzero(active)
+                soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
+                dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic)
+                rnew = integrate.rungs_for(dts[idx], block_dt, R, int(ic["min_rung"]))
+                # a longer step must start on a multiple of its own length
+                for _ in range(R + 1):
+                    bad = (rnew < rung[idx]) & (nxt % np.left_shift(np.int64(1), R - rnew) != 0)
+                    if not bad.any():
+                        break
+                    rnew[bad] += 1
+                rung[idx] = rnew
+                rung = self._limit(rung, idx)
+                length[idx] = np.left_shift(np.int64(1), (R - rung[idx]))
+                op = np.zeros(g.n)
+                op[idx] = 0.5 * length[idx] * tau
+                integrate.kick_active(g.vel, g.acc, op, active, nd)
+                if hyd_u:
+                    g.u[idx] += op[idx] * g.dudt[idx]
+                if self.sinks.n:
+                    ssteps = integrate.sink_timesteps(self.sinks, ic["eta_accel"])
+                    sink_len = int(1 << (R - int(integrate.rungs_for(np.array([ssteps.min()]), block_dt, R)[0])))
+                    while sink_len > 1 and nxt % sink_len:
+                        sink_len //= 2
+            self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
+            tick = nxt
+        self.t += block_dt
+        self.step += 1
+        self.dt_last = block_dt
+        self.updates += upd
+        self._block_info = (upd, nsub, int(rung.max()) if g.n else 0)
+        if self.sink_model is not None:
+            t1 = _time.perf_counter()
+            self.gas, self.sinks, self.next_id, changed = self.sink_model.apply(
+                self.gas, self.sinks, self.next_id, self.forces, self.box)
+            self.phase_seconds["sinks"] = self.phase_seconds.get("sinks", 0.0) + _time.perf_counter() - t1
+            if changed:
+                self.compute_forces()
+
+    def _limit(self, rung, query):
+        """Apply the Saitoh & Makino limiter to particles ``query`` using the current tree."""
+        if not (self.cfg["integrator"]["limiter"] and self.hydro) or query.size == 0:
+            return rung
+        tree = getattr(self.forces, "tree", None)
+        if tree is None:
+            return rung
+        from sphsim.physics import tree as T
+        offs, idx = T.neighbours_gather(tree, self.gas.pos, self.gas.pos[query], self.gas.h[query], self.box)
+        return integrate.limit_rungs(rung, query, offs, idx)
+
+    def block_length(self, t_next: float) -> float:
+        """Base step of a block: dt_max (or snapshot_dt), shortened so that the deepest rung
+        resolves the smallest particle step, and to land on the next output time."""
+        ic = self.cfg["integrator"]
+        dt_max = ic["dt_max"] or float(self.cfg["output"]["snapshot_dt"])
+        dt_min_particle = self.choose_dt()  # global minimum; also applies the dt_min guard
+        D = min(dt_max, dt_min_particle * (1 << int(ic["max_rungs"])))
+        return D
+
     # ------------------------------------------------------------------ main loop
     def _on_sigint(self, signum, frame):
         if self._interrupted:
@@ -387,13 +514,16 @@ class Simulation:
                     code, msg = 130, f"interrupted at step {self.step}, t = {self.t:.6g}; resume with --resume"
                     break
                 t_next = min(self.snapshot_time(self.snap_index), t_end)
-                dt = self.choose_dt()
+                dt = self.block_length(t_next) if self.individual else self.choose_dt()
                 if self.t + dt >= t_next - 1e-12 * max(abs(t_next), 1.0):
                     dt = t_next - self.t
                     land = True
                 else:
                     land = False
-                self.do_step(dt)
+                if self.individual:
+                    self.do_block(dt)
+                else:
+                    self.do_step(dt)
                 if land:
                     self.t = t_next
                 self.check_physical_or_stop()

@@ -2,7 +2,8 @@
 
 Columns (INTERFACE.md order, more may follow):
 step,time,dt,n_gas,n_sink,mass,e_kin,e_therm,e_pot,e_tot,px,py,pz,lx,ly,lz,wall_s, then
-energy_error (|E - E0| / |E0|, E0 at step 0), n_active, rho_max, h_min.
+energy_error (|E - E0| / |E0|, E0 at step 0), n_active (particle updates in the step),
+rho_max, h_min, n_substeps and max_rung (individual time steps: substeps in the block, deepest rung).
 """
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import os
 import numpy as np
 
 COLUMNS = ["step", "time", "dt", "n_gas", "n_sink", "mass", "e_kin", "e_therm", "e_pot", "e_tot",
-           "px", "py", "pz", "lx", "ly", "lz", "wall_s", "energy_error", "n_active", "rho_max", "h_min"]
+           "px", "py", "pz", "lx", "ly", "lz", "wall_s", "energy_error", "n_active", "rho_max", "h_min",
+           "n_substeps", "max_rung"]
 
 
 def conserved(gas, sinks, e_therm_specific, e_pot):
