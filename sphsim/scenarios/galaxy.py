@@ -75,6 +75,7 @@ def generate(p: Params, ctx: ScenarioContext) -> InitialConditions:
     q = p.axis_ratio if ndim == 3 else 1.0
     pos[:, 2] *= q
     mass = np.full(n, p.gas_mass / n)
+    pl.recentre(pos, np.zeros_like(pos), mass, ndim)
     Rc = np.hypot(pos[:, 0], pos[:, 1])
     z = pos[:, 2]
     r = np.sqrt(Rc ** 2 + z ** 2) + 1e-300
