@@ -41,8 +41,9 @@ ST_CAPPED = 2  # isolated: H capped at h_max
 
 @njit(cache=True, inline="always")
 def min_image(dx, L):
-    """Minimum-image separation along one axis (L = 0: open)."""
-    if L > 0.0:
+    """Minimum-image separation along one axis (L = 0: open).  Antisymmetric bit for bit
+    (rint rounds half to even), so pair forces stay exactly antisymmetric."""
+    if L > 0.0 and abs(dx) > 0.5 * L:
         dx -= L * np.rint(dx / L)
     return dx
 

@@ -54,10 +54,9 @@ from .kernels import kernel_dshape, kernel_norm
 
 
 @njit(parallel=True, cache=True)
-def _divcurl(pos, vel, mass, invh, rho, omega, cs, offs, nbr, ndim, kid, box,
+def _divcurl(pos, vel, mass, invh, fac, rho, omega, cs, offs, nbr, ndim, kid, box,
              divv, curlv, fbal):
     n = pos.shape[0]
-    cn = kernel_norm(ndim, kid)
     for i in prange(n):
         xi = pos[i, 0]
         yi = pos[i, 1]
@@ -66,7 +65,7 @@ def _divcurl(pos, vel, mass, invh, rho, omega, cs, offs, nbr, ndim, kid, box,
         vyi = vel[i, 1]
         vzi = vel[i, 2]
         ih = invh[i]
-        fac = cn * ih ** (ndim + 1)
+        fi = fac[i]
         dv = 0.0
         cx = 0.0
         cy = 0.0
@@ -82,7 +81,7 @@ def _divcurl(pos, vel, mass, invh, rho, omega, cs, offs, nbr, ndim, kid, box,
             q = r * ih
             if q >= 1.0 or r == 0.0:
                 continue
-            F = mass[j] * fac * kernel_dshape(q, ndim, kid) / r
+            F = mass[j] * fi * kernel_dshape(q, ndim, kid) / r
             ux = vxi - vel[j, 0]
             uy = vyi - vel[j, 1]
             uz = vzi - vel[j, 2]
@@ -98,10 +97,9 @@ def _divcurl(pos, vel, mass, invh, rho, omega, cs, offs, nbr, ndim, kid, box,
 
 
 @njit(parallel=True, cache=True)
-def _forces(pos, vel, mass, h, invh, rho, P, cs, omega, A, B, alpha, fbal, u, offs, nbr, ndim,
-            kid, box, visc_form, beta, cond, acc, dudt, vsig):
+def _forces(pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u, offs, nbr,
+            ndim, kid, box, visc_form, beta, cond, acc, dudt, vsig):
     n = pos.shape[0]
-    cn = kernel_norm(ndim, kid)
     for i in prange(n):
         xi = pos[i, 0]
         yi = pos[i, 1]
@@ -110,7 +108,7 @@ def _forces(pos, vel, mass, h, invh, rho, P, cs, omega, A, B, alpha, fbal, u, of
         vyi = vel[i, 1]
         vzi = vel[i, 2]
         ihi = invh[i]
-        faci = cn * ihi ** (ndim + 1)
+        faci = fac[i]
         rhoi = rho[i]
         ci = cs[i]
         Ai = A[i]
@@ -134,7 +132,7 @@ def _forces(pos, vel, mass, h, invh, rho, P, cs, omega, A, B, alpha, fbal, u, of
             qi = r * ihi
             qj = r * ihj
             Fi = faci * kernel_dshape(qi, ndim, kid) if qi < 1.0 else 0.0
-            Fj = cn * ihj ** (ndim + 1) * kernel_dshape(qj, ndim, kid) if qj < 1.0 else 0.0
+            Fj = fac[j] * kernel_dshape(qj, ndim, kid) if qj < 1.0 else 0.0
             if Fi == 0.0 and Fj == 0.0:
                 continue
             invr = 1.0 / r
@@ -228,10 +226,11 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     offs = np.asarray(offs, dtype=np.int64)
     nbr = np.asarray(nbr, dtype=np.int64)
     invh = 1.0 / h
+    fac = kernel_norm(int(ndim), int(kid)) * invh ** (int(ndim) + 1)
     divv = np.empty(n)
     curlv = np.empty(n)
     fbal = np.empty(n)
-    _divcurl(pos, vel, mass, invh, rho, omega, cs, offs, nbr, int(ndim), int(kid), boxa,
+    _divcurl(pos, vel, mass, invh, fac, rho, omega, cs, offs, nbr, int(ndim), int(kid), boxa,
              divv, curlv, fbal)
     if not balsara:
         fbal[:] = 1.0
@@ -241,7 +240,7 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     with np.errstate(divide="ignore", invalid="ignore"):
         A = P / (omega * rho * rho)
         B = 1.0 / (omega * rho)
-    _forces(pos, vel, mass, h, invh, rho, P, cs, omega, A, B, alpha, fbal, u, offs, nbr,
+    _forces(pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u, offs, nbr,
             int(ndim), int(kid), boxa, int(visc_form), float(beta), cond, acc, dudt, vsig)
     return acc, dudt, vsig, divv, curlv
 
