@@ -1,0 +1,187 @@
+"""`sphsim sweep`: grid expansion, run directories, summary.csv, skip / resume / failure containment
+on a 2-worker Dask LocalCluster, and kill-and-rerun."""
+import csv
+import glob
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from sphsim import sweep as S
+from tests.conftest import ROOT, run_cli, write_yaml
+
+# tiny runs: 50 particles, a handful of steps, NUMBA_NUM_THREADS=1 per run
+TINY = """
+scenario: uniform_sphere
+initial_conditions: {n_particles: 50, internal_energy: 0.2, seed: 3}
+physics:
+  gravity: {method: direct, softening: 0.05}
+  hydro: {n_neighbours: 30}
+  eos: {type: polytropic, K: 0.5, gamma: 1.6667}
+time: {t_end: 0.04}
+output: {snapshot_dt: 0.02}
+"""
+
+# long enough (600 steps) to be killed mid-run; a checkpoint every 0.1 s of wall time
+LONG = TINY.replace("t_end: 0.04", "t_end: 0.3").replace(
+    "snapshot_dt: 0.02}", "snapshot_dt: 0.1, checkpoint_wall_s: 0.1}") + "integrator: {dt_max: 0.0005}\n"
+
+
+def rows(d):
+    with open(os.path.join(d, "summary.csv"), newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ----------------------------------------------------------------------------- pure functions
+def test_expand_grid_product_zip_and_names():
+    keys, pts = S.expand_grid(["physics.eos.K=0.1,1", "initial_conditions.seed=1,2,3"],
+                              ["physics.eos.gamma=1.4,1.6667", "initial_conditions.internal_energy=0.1,0.2"])
+    assert keys == ["physics.eos.K", "initial_conditions.seed", "physics.eos.gamma",
+                    "initial_conditions.internal_energy"]
+    assert len(pts) == 2 * 3 * 2
+    # zipped keys vary together, never crossed
+    assert {(dict(p)["physics.eos.gamma"], dict(p)["initial_conditions.internal_energy"]) for p in pts} == \
+        {("1.4", "0.1"), ("1.6667", "0.2")}
+    assert S.point_name(pts[0]) == ("physics.eos.K=0.1,initial_conditions.seed=1,physics.eos.gamma=1.4,"
+                                    "initial_conditions.internal_energy=0.1")
+    assert S.split_values("[1,2],[3, 4],5") == ["[1,2]", "[3, 4]", "5"]
+
+
+@pytest.mark.parametrize("grid,zips,needle", [
+    (["physics.eos.K"], None, "not KEY=V1,V2"),
+    (["physics.eos.K=1,,2"], None, "empty value"),
+    (["physics.eos.K=1,1"], None, "repeated"),
+    (["physics.eos.K=1", "physics.eos.K=2"], None, "given twice"),
+    (None, ["physics.eos.K=1,2", "physics.eos.gamma=1.4"], "same length"),
+    (None, None, "at least one --grid"),
+])
+def test_expand_grid_rejects_bad_options(grid, zips, needle):
+    from sphsim.config import ConfigError
+    with pytest.raises(ConfigError, match=needle):
+        S.expand_grid(grid, zips)
+
+
+def test_bad_sweep_options_exit_2(tmp_path):
+    from typer.testing import CliRunner
+    from sphsim.cli import app
+    cfg = write_yaml(tmp_path / "tiny.yaml", TINY)
+    r = CliRunner().invoke(app, ["sweep", cfg, "--grid", "physics.eos.KK=1,2", "--out", str(tmp_path / "s")])
+    assert r.exit_code == 2
+    assert "physics.eos.KK" in r.output and "physics.eos.K'" in r.output  # names it and the closest key
+    r = CliRunner().invoke(app, ["sweep", cfg, "--grid", "physics.eos.K:1,2", "--out", str(tmp_path / "s")])
+    assert r.exit_code == 2 and "--grid 'physics.eos.K:1,2'" in r.output
+    r = CliRunner().invoke(app, ["sweep", cfg, "--grid", "physics.eos.K=1,2", "--set", "physics.eos.K=3",
+                                 "--out", str(tmp_path / "s")])
+    assert r.exit_code == 2 and "both swept and given with --set" in r.output
+    assert not os.path.exists(tmp_path / "s")
+
+
+def test_read_summary_roundtrip(tmp_path):
+    p = S.Point(values=[("physics.eos.K", "0.1"), ("initial_conditions.seed", "2")])
+    p.row = {"status": "finished", "wall_s": 1.5, "time": 0.04, "steps": 7, "energy_error": 1e-3, "n_sink": 0,
+             "rho_max": 2.0, "message": "ok, done"}
+    q = S.Point(values=[("physics.eos.K", "1"), ("initial_conditions.seed", "2")], row={"status": "failed",
+                                                                                          "message": "bad"})
+    S.write_summary(str(tmp_path / "summary.csv"), ["physics.eos.K", "initial_conditions.seed"], [p, q])
+    rs = S.read_summary(str(tmp_path))
+    assert S.swept_keys(str(tmp_path)) == ["physics.eos.K", "initial_conditions.seed"]
+    assert list(rs[0])[:8] == ["physics.eos.K", "initial_conditions.seed"] + S.FIXED_COLUMNS
+    assert rs[0]["physics.eos.K"] == 0.1 and rs[0]["steps"] == 7 and rs[0]["message"] == "ok, done"
+    assert rs[1]["status"] == "failed" and rs[1]["time"] is None
+
+
+# ----------------------------------------------------------------------------- on a LocalCluster
+def test_grid_2x2_runs_four_points_then_rerun_skips(tmp_path):
+    cfg = write_yaml(tmp_path / "tiny.yaml", TINY)
+    out = str(tmp_path / "sw")
+    args = ["sweep", cfg, "--grid", "physics.eos.K=0.1,1", "--grid", "initial_conditions.seed=1,2",
+            "--out", out, "--workers", "2"]
+    r = run_cli(*args)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "LocalCluster of 2 workers" in r.stdout
+    dirs = sorted(d for d in os.listdir(out) if os.path.isdir(os.path.join(out, d)))
+    assert dirs == ["physics.eos.K=0.1,initial_conditions.seed=1", "physics.eos.K=0.1,initial_conditions.seed=2",
+                    "physics.eos.K=1,initial_conditions.seed=1", "physics.eos.K=1,initial_conditions.seed=2"]
+    rs = rows(out)
+    assert len(rs) == 4
+    assert list(rs[0])[:8] == ["physics.eos.K", "initial_conditions.seed"] + S.FIXED_COLUMNS
+    for row, d in zip(rs, dirs):
+        assert row["status"] == "finished", row
+        assert float(row["time"]) == pytest.approx(0.04)
+        assert int(row["steps"]) >= 2 and row["n_sink"] == "0"
+        assert float(row["energy_error"]) < 0.1 and float(row["rho_max"]) > 0 and float(row["r_half"]) > 0
+        # each point really ran with its own values
+        import yaml
+        with open(os.path.join(out, d, "config.yaml")) as f:
+            c = yaml.safe_load(f)
+        assert str(c["physics"]["eos"]["K"]) in (row["physics.eos.K"], row["physics.eos.K"] + ".0")
+        assert c["initial_conditions"]["seed"] == int(row["initial_conditions.seed"])
+    # a stiffer gas (K=1) expands more than a soft one (K=0.1): the points differ physically
+    by = {(r_["physics.eos.K"], r_["initial_conditions.seed"]): float(r_["r_half_ratio"]) for r_ in rs}
+    assert by[("1", "1")] > by[("0.1", "1")]
+    mtimes = {d: os.path.getmtime(os.path.join(out, d, "diagnostics.csv")) for d in dirs}
+
+    r2 = run_cli(*args)
+    assert r2.returncode == 0, r2.stdout + r2.stderr
+    assert r2.stdout.count("skip ") == 4 and "LocalCluster" not in r2.stdout
+    assert {d: os.path.getmtime(os.path.join(out, d, "diagnostics.csv")) for d in dirs} == mtimes
+    assert [r_["status"] for r_ in rows(out)] == ["finished"] * 4
+    assert [r_["steps"] for r_ in rows(out)] == [r_["steps"] for r_ in rs]
+
+
+def test_bad_point_fails_others_finish(tmp_path):
+    cfg = write_yaml(tmp_path / "tiny.yaml", TINY)
+    out = str(tmp_path / "sw")
+    r = run_cli("sweep", cfg, "--grid", "physics.eos.gamma=0.5,1.6667", "--out", out, "--workers", "2")
+    assert r.returncode == 1, r.stdout + r.stderr  # some point failed
+    rs = {row["physics.eos.gamma"]: row for row in rows(out)}
+    assert rs["0.5"]["status"] == "failed"
+    assert "physics.eos.gamma must be > 1" in rs["0.5"]["message"]
+    assert rs["1.6667"]["status"] == "finished" and float(rs["1.6667"]["time"]) == pytest.approx(0.04)
+
+
+def test_killed_sweep_resumes_on_rerun(tmp_path):
+    cfg = write_yaml(tmp_path / "long.yaml", LONG)
+    out = str(tmp_path / "sw")
+    args = [sys.executable, "-m", "sphsim.cli", "sweep", cfg, "--grid", "physics.eos.K=0.2,0.5",
+            "--out", out, "--workers", "2", "--quiet"]
+    p = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+    try:
+        t0 = time.time()
+        mid = False
+        while time.time() - t0 < 120 and p.poll() is None:
+            for d in glob.glob(os.path.join(out, "physics*")):
+                cks = glob.glob(os.path.join(d, "checkpoints", "checkpoint_*.hdf5"))
+                if not os.path.exists(os.path.join(d, S.DONE)) and any(not c.endswith("_0000000000.hdf5") for c in cks):
+                    mid = True
+            if mid:
+                break
+            time.sleep(0.05)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)  # the sweep, its Dask workers and their runs
+        p.wait()
+    assert mid, "the sweep finished before it could be killed mid-run"
+    time.sleep(0.5)
+    unfinished = [d for d in glob.glob(os.path.join(out, "physics*")) if not os.path.exists(os.path.join(d, S.DONE))]
+    assert unfinished
+    r = run_cli("sweep", cfg, "--grid", "physics.eos.K=0.2,0.5", "--out", out, "--workers", "2")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "resume physics.eos.K=" in r.stdout
+    rs = rows(out)
+    assert [row["status"] for row in rs] == ["finished", "finished"]
+    assert all(float(row["time"]) == pytest.approx(0.3) for row in rs)
+    resumed = 0
+    for d in unfinished:
+        with open(os.path.join(d, "log.txt")) as f:
+            resumed += "resumed from step" in f.read()
+        # diagnostics continuous after the resume: one row per step, no gaps or repeats
+        from sphsim.io.diagnostics import read_diagnostics
+        import numpy as np
+        st = read_diagnostics(os.path.join(d, "diagnostics.csv"))["step"]
+        np.testing.assert_array_equal(st, np.arange(st.size))
+    assert resumed >= 1
