@@ -47,8 +47,20 @@ def lane_emden(n, dxi=1e-3, xi_max=50.0):
         thn = th + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
         dthn = dth + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
         if thn <= 0.0:
-            # linear interpolation of the root inside the last step (error O(h^2 theta''))
+            # root of the cubic Hermite interpolant on the last step (error O(h^4))
             f = th / (th - thn)
+            for _ in range(30):
+                h00 = 2 * f ** 3 - 3 * f ** 2 + 1
+                h10 = f ** 3 - 2 * f ** 2 + f
+                h01 = -2 * f ** 3 + 3 * f ** 2
+                h11 = f ** 3 - f ** 2
+                p = h00 * th + h10 * h * dth + h01 * thn + h11 * h * dthn
+                dp = ((6 * f ** 2 - 6 * f) * th + (3 * f ** 2 - 4 * f + 1) * h * dth
+                      + (-6 * f ** 2 + 6 * f) * thn + (3 * f ** 2 - 2 * f) * h * dthn)
+                step = p / dp
+                f -= step
+                if abs(step) < 1e-15:
+                    break
             x1 = x + f * h
             d1 = dth + f * (dthn - dth)
             xs.append(x1)
