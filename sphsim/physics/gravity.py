@@ -21,7 +21,7 @@ a multipole if
                                    further apart than 2.8 max(eps_leaf, eps_node)
 
 where ``d`` is the distance from the node's centre of mass to the target leaf's bounding
-box, ``l`` the side of the node's geometric cell, ``s = 2/sqrt(3)`` (OPEN_SCALE, calibrated
+box, ``l`` the side of the node's geometric cell, ``s = 2/sqrt(3)`` in 3D, 1.25 in 2D (calibrated
 so theta = 0.7 meets rms 1e-3 / p99 6e-3 with quadrupoles) and ``delta`` the distance of
 the centre of mass from the cell centre (the Barnes-Hut safeguard, as in pytreegrav and
 GADGET's extra box test: a target inside or next to a node's box always opens it).
@@ -47,6 +47,7 @@ THETA_WARN = 1.0
 # cell size used in the opening test = OPEN_SCALE x geometric side (2/sqrt(3); calibrated
 # so that theta = 0.7 meets rms <= 1e-3, p99 <= 6e-3 with quadrupoles; docs/accuracy.md)
 OPEN_SCALE = 1.1547005383792515
+OPEN_SCALE_2D = 1.25  # 2D: in-plane cancellations make relative errors larger
 
 
 def theta_warning(theta: float):
@@ -77,13 +78,13 @@ def _check_eps(eps, n, name="eps"):
 @njit(cache=True, inline="always")
 def _pair(r2, h):
     """Spline-softened (fac, w): acc += m * fac * (x_j - x_i), pot += m * w (G = 1)."""
-    if r2 >= h * h:
-        rinv = 1.0 / np.sqrt(r2)
-        return rinv * rinv * rinv, -rinv
     if r2 <= 0.0:
         if h > 0.0:
             return 0.0, -2.8 / h
         return 0.0, 0.0
+    if r2 >= h * h:
+        rinv = 1.0 / np.sqrt(r2)
+        return rinv * rinv * rinv, -rinv
     r = np.sqrt(r2)
     hinv = 1.0 / h
     u = r * hinv
@@ -155,7 +156,7 @@ def _walk(g0, g1, g2, G0, G1, G2, geps, self_leaf, theta, nxt, leaf, bmin, bmax,
                         d2 += (c - hi) * (c - hi)
                     dc = c - centre[nd, a]
                     dl2 += dc * dc
-                lim = OPEN_SCALE * 2.0 * half[nd] * itheta + np.sqrt(dl2)
+                lim = 2.0 * half[nd] * itheta + np.sqrt(dl2)
                 lim2 = lim * lim
                 if d2 > lim2:
                     if nc >= cells.shape[0]:
@@ -175,7 +176,7 @@ def _walk(g0, g1, g2, G0, G1, G2, geps, self_leaf, theta, nxt, leaf, bmin, bmax,
     return cells, nc, leafs, nl
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _interact(tx, ty, tz, teps, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
               count, mass, com, quad, multipole, ax, ay, az, ph, cbuf):
     """Accumulate (G = 1) accelerations/potentials of nt targets from the lists."""
@@ -263,65 +264,64 @@ def _interact(tx, ty, tz, teps, tid, nt, cells, nc, leafs, nl, spos, smass, seps
     return cbuf
 
 
+@njit(cache=True)
+def _tree_chunk(c, nchunk, acc, pot, spos, smass, seps, active_s, start, count, nxt, leaf,
+                leaves, bmin, bmax, centre, half, mass, com, quad, epsmax, theta, multipole, G):
+    """Target leaves c, c + nchunk, ... (own buffers; writes only their particles' slots)."""
+    ngroups = leaves.shape[0]
+    cells = np.empty(1024, dtype=np.int64)
+    leafs = np.empty(256, dtype=np.int64)
+    cbuf = np.empty((1024, 10))
+    cap = 16
+    for g in range(c, ngroups, nchunk):
+        cap = max(cap, count[leaves[g]])
+    tx = np.empty(cap)
+    ty = np.empty(cap)
+    tz = np.empty(cap)
+    te = np.empty(cap)
+    tid = np.empty(cap, dtype=np.int64)
+    ax = np.empty(cap)
+    ay = np.empty(cap)
+    az = np.empty(cap)
+    ph = np.empty(cap)
+    for g in range(c, ngroups, nchunk):
+        L = leaves[g]
+        s = start[L]
+        nt = 0
+        for i in range(s, s + count[L]):
+            if active_s[i]:
+                tx[nt] = spos[i, 0]
+                ty[nt] = spos[i, 1]
+                tz[nt] = spos[i, 2]
+                te[nt] = seps[i]
+                tid[nt] = i
+                nt += 1
+        if nt == 0:
+            continue
+        cells, nc, leafs, nl = _walk(bmin[L, 0], bmin[L, 1], bmin[L, 2], bmax[L, 0],
+                                     bmax[L, 1], bmax[L, 2], epsmax[L], L, theta, nxt,
+                                     leaf, bmin, bmax, com, epsmax, centre, half, cells, leafs)
+        cbuf = _interact(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps,
+                         start, count, mass, com, quad, multipole, ax, ay, az, ph, cbuf)
+        for t in range(nt):
+            i = tid[t]
+            acc[i, 0] = G * ax[t]
+            acc[i, 1] = G * ay[t]
+            acc[i, 2] = G * az[t]
+            pot[i] = G * ph[t]
+
+
 @njit(cache=True, parallel=True)
 def _tree_self(spos, smass, seps, active_s, start, count, nxt, leaf, leaves, bmin, bmax,
                centre, half, mass, com, quad, epsmax, theta, multipole, G, nthreads):
     n = spos.shape[0]
     acc = np.zeros((n, 3))
     pot = np.zeros(n)
-    ngroups = leaves.shape[0]
-    nchunk = min(ngroups, 16 * nthreads)
+    nchunk = min(leaves.shape[0], 16 * nthreads)
     for c in prange(nchunk):
-        cells = np.empty(1024, dtype=np.int64)
-        leafs = np.empty(256, dtype=np.int64)
-        cbuf = np.empty((1024, 10))
-        cap = 64
-        tx = np.empty(cap)
-        ty = np.empty(cap)
-        tz = np.empty(cap)
-        te = np.empty(cap)
-        tid = np.empty(cap, dtype=np.int64)
-        ax = np.empty(cap)
-        ay = np.empty(cap)
-        az = np.empty(cap)
-        ph = np.empty(cap)
-        for g in range(c, ngroups, nchunk):
-            L = leaves[g]
-            s = start[L]
-            cnt = count[L]
-            if cnt > cap:
-                cap = cnt
-                tx = np.empty(cap)
-                ty = np.empty(cap)
-                tz = np.empty(cap)
-                te = np.empty(cap)
-                tid = np.empty(cap, dtype=np.int64)
-                ax = np.empty(cap)
-                ay = np.empty(cap)
-                az = np.empty(cap)
-                ph = np.empty(cap)
-            nt = 0
-            for i in range(s, s + cnt):
-                if active_s[i]:
-                    tx[nt] = spos[i, 0]
-                    ty[nt] = spos[i, 1]
-                    tz[nt] = spos[i, 2]
-                    te[nt] = seps[i]
-                    tid[nt] = i
-                    nt += 1
-            if nt == 0:
-                continue
-            cells, nc, leafs, nl = _walk(bmin[L, 0], bmin[L, 1], bmin[L, 2], bmax[L, 0],
-                                         bmax[L, 1], bmax[L, 2], epsmax[L], L, theta, nxt,
-                                         leaf, bmin, bmax, com, epsmax, centre, half, cells, leafs)
-            cbuf = _interact(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps,
-                             start, count, mass, com, quad, multipole, ax, ay, az, ph, cbuf)
-            for t in range(nt):
-                i = tid[t]
-                acc[i, 0] = G * ax[t]
-                acc[i, 1] = G * ay[t]
-                acc[i, 2] = G * az[t]
-                pot[i] = G * ph[t]
+        _tree_chunk(c, nchunk, acc, pot, spos, smass, seps, active_s, start, count, nxt, leaf,
+                    leaves, bmin, bmax, centre, half, mass, com, quad, epsmax, theta,
+                    multipole, G)
     return acc, pot
 
 
@@ -359,7 +359,7 @@ def _tree_points(points, peps, spos, smass, seps, start, count, nxt, leaf, bmin,
     return acc, pot
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _direct(pos, mass, eps, tpos, teps, tself, G):
     """Exact softened sum over all sources for each target (skip source tself[i])."""
     m = tpos.shape[0]
@@ -442,6 +442,7 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
         if a.shape != (n,):
             raise ValueError(f"active must be a boolean mask of length {n}")
         act_s = _gather(a, tree.order)
+    theta = float(theta) / (OPEN_SCALE if tree.ndim == 3 else OPEN_SCALE_2D)
     acc_s, pot_s = _tree_self(tree.spos, tree.smass, seps, act_s, tree.start, tree.count,
                               tree.next, tree.leaf, tree.leaves, tree.bmin, tree.bmax,
                               tree.centre, tree.half, tree.mass, tree.com, tree.quad, epsmax, float(theta),
@@ -461,6 +462,7 @@ def gravity_tree_at(tree: Tree, pos, mass, eps, points, eps_points, G: float, th
     epsmax = node_max(tree, seps)
     if pts.shape[0] == 0:
         return np.zeros((0, 3)), np.zeros(0)
+    theta = float(theta) / (OPEN_SCALE if tree.ndim == 3 else OPEN_SCALE_2D)
     return _tree_points(pts, pe, tree.spos, tree.smass, seps, tree.start, tree.count,
                         tree.next, tree.leaf, tree.bmin, tree.bmax, tree.centre, tree.half,
                         tree.mass, tree.com,

@@ -1,0 +1,195 @@
+"""Tree gravity against direct summation and analytic profiles (issue 3)."""
+import numba
+import numpy as np
+import pytest
+
+from sphsim.bench import sample_plummer, sample_uniform_sphere
+from sphsim.physics.gravity import (gravity, gravity_direct, gravity_direct_at, gravity_tree,
+                                    gravity_tree_at, theta_warning)
+from sphsim.physics.tree import build_tree
+
+N = 20000
+EPS = 1e-3
+
+
+def _set(dist, n=N, seed=0, ndim=3):
+    rng = np.random.default_rng(seed)
+    if dist == "plummer":
+        pos = sample_plummer(n, rng)
+    elif dist == "uniform":
+        pos = sample_uniform_sphere(n, rng)
+    else:  # 2D: Plummer sphere projected onto the z = 0 plane
+        r = np.linalg.norm(sample_plummer(n, rng)[:, :2], axis=1)
+        ph = rng.uniform(0, 2 * np.pi, n)
+        pos = np.stack([r * np.cos(ph), r * np.sin(ph), np.zeros(n)], 1)
+    return pos, np.full(n, 1.0 / n)
+
+
+_REF = {}
+
+
+def _reference(dist, ndim=3):
+    key = (dist, ndim)
+    if key not in _REF:
+        pos, m = _set(dist)
+        sel = np.sort(np.random.default_rng(1).choice(N, 1500, replace=False))
+        act = np.zeros(N, bool)
+        act[sel] = True
+        ad, pd = gravity_direct(pos, m, EPS, 1.0, act)
+        _REF[key] = (pos, m, sel, ad[sel], pd[sel])
+    return _REF[key]
+
+
+def _err(dist, theta, multipole, ndim=3):
+    pos, m, sel, ad, pd = _reference(dist, ndim)
+    tree = build_tree(pos, m, ndim)
+    a, p = gravity_tree(tree, pos, m, EPS, 1.0, theta, multipole)
+    e = np.linalg.norm(a[sel] - ad, axis=1)
+    amag = np.linalg.norm(ad, axis=1)
+    return np.sqrt((e ** 2).mean() / (amag ** 2).mean()), np.percentile(e / amag, 99), a, p
+
+
+@pytest.mark.parametrize("dist", ["plummer", "uniform"])
+def test_accuracy_theta07(dist):
+    rms, p99, _, _ = _err(dist, 0.7, 2)
+    assert rms <= 1e-3 and p99 <= 6e-3, (rms, p99)
+    rms1, _, _, _ = _err(dist, 0.7, 1)
+    assert rms1 <= 6e-3, rms1
+    assert rms1 > rms  # quadrupoles help
+
+
+def test_accuracy_2d():
+    rms, p99, _, _ = _err("disc", 0.7, 2, ndim=2)
+    assert rms <= 1e-3 and p99 <= 6e-3, (rms, p99)
+    rms1, _, _, _ = _err("disc", 0.7, 1, ndim=2)
+    assert rms1 <= 6e-3, rms1
+
+
+def test_error_monotone_in_theta():
+    errs = [_err("plummer", th, 2)[0] for th in (1.2, 1.0, 0.7, 0.5, 0.3)]
+    assert all(a > b for a, b in zip(errs, errs[1:])), errs
+    assert errs[-1] < 1e-4
+
+
+def test_momentum_and_potential_energy():
+    pos, m = _set("uniform")
+    a, p = gravity(pos, m, EPS, 1.0, theta=0.7)
+    f = (m[:, None] * a).sum(0)
+    assert np.linalg.norm(f) < 1e-3 * (m * np.linalg.norm(a, axis=1)).sum()
+    W = 0.5 * (m * p).sum()
+    # uniform sphere -(3/5) G M^2 / R; the N-body estimate converges like N^(-1/3)
+    assert W == pytest.approx(-0.6, rel=0.01)
+    # tree potential energy equals the direct sum to 1e-4
+    _, pd = gravity_direct(pos, m, EPS, 1.0)
+    assert 0.5 * (m * pd).sum() == pytest.approx(W, rel=1e-4)
+
+
+def test_plummer_profiles():
+    rng = np.random.default_rng(4)
+    pos = sample_plummer(N, rng, rmax=1e3)
+    m = np.full(N, 1.0 / N)
+    a, p = gravity(pos, m, EPS, 1.0, theta=0.7)
+    r = np.linalg.norm(pos, axis=1)
+    ar = -(a * pos).sum(1) / r
+    edges = np.linspace(0.2, 2.0, 10)
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        s = (r > lo) & (r < hi)
+        rr = r[s]
+        assert p[s].mean() == pytest.approx((-1 / np.sqrt(rr ** 2 + 1)).mean(), rel=0.03)
+        assert ar[s].mean() == pytest.approx((rr / (rr ** 2 + 1) ** 1.5).mean(), rel=0.05)
+
+
+def test_tree_at_points_and_active():
+    pos, m = _set("plummer", 5000)
+    tree = build_tree(pos, m, 3)
+    pts = np.array([[0.1, 0.2, -0.3], [3.0, 0, 0], [0, 0, 0], [50, 50, 50]])
+    at, pt = gravity_tree_at(tree, pos, m, EPS, pts, 0.01, 1.0, 0.5)
+    ad, pd = gravity_direct_at(pos, m, EPS, pts, 0.01, 1.0)
+    assert np.allclose(at, ad, rtol=2e-3, atol=2e-4 * np.abs(ad).max())
+    assert np.allclose(pt, pd, rtol=1e-3)
+    act = np.zeros(5000, bool)
+    act[::7] = True
+    a1, p1 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=act)
+    a2, p2 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7)
+    assert np.array_equal(a1[act], a2[act]) and np.all(a1[~act] == 0) and np.all(p1[~act] == 0)
+
+
+def test_softening_kernel():
+    # two particles: Newtonian beyond h = 2.8 eps, force = -dphi/dr inside, finite at 0
+    eps = 0.1
+    m = np.array([1.0, 2.0])
+    for r in (0.01, 0.1, 0.2, 0.279, 0.3, 1.0):
+        a, p = gravity_direct(np.array([[0, 0, 0], [r, 0, 0.0]]), m, eps, 1.0)
+        d = 1e-6
+        _, pp = gravity_direct(np.array([[0, 0, 0], [r + d, 0, 0.0]]), m, eps, 1.0)
+        _, pm = gravity_direct(np.array([[0, 0, 0], [r - d, 0, 0.0]]), m, eps, 1.0)
+        assert a[0, 0] == pytest.approx((pp[0] - pm[0]) / (2 * d), rel=1e-5)
+        if r >= 0.28:
+            assert a[0, 0] == pytest.approx(2.0 / r ** 2) and p[0] == pytest.approx(-2.0 / r)
+        else:
+            assert 0 < a[0, 0] < 2.0 / r ** 2
+        assert a[0, 0] == pytest.approx(-2 * a[1, 0])
+    _, p0 = gravity_direct(np.zeros((2, 3)), np.ones(2), eps, 1.0)
+    assert p0[0] == pytest.approx(-1.0 / eps)  # Plummer-equivalent: phi(0) = -G m / eps
+
+
+def test_robustness():
+    rng = np.random.default_rng(9)
+    # N = 1 and N = 2
+    a, p = gravity(np.zeros((1, 3)), np.ones(1), EPS, 1.0)
+    assert np.all(a == 0) and np.all(p == 0)
+    a, p = gravity(np.array([[0, 0, 0], [1.0, 0, 0]]), np.ones(2), 0.0, 1.0)
+    assert np.allclose(a[:, 0], [1.0, -1.0])
+    # exact duplicates (with and without softening)
+    pos = np.vstack([np.tile([[0.5, 0.5, 0.5]], (500, 1)), rng.normal(size=(500, 3))])
+    for eps in (EPS, 0.0):
+        a, p = gravity(pos, np.full(1000, 1e-3), eps, 1.0)
+        assert np.all(np.isfinite(a)) and np.all(np.isfinite(p))
+    # clustered + one particle at 1e8 radius
+    pos = rng.normal(size=(4000, 3)) * 1e-6
+    pos[:5] = rng.normal(size=(5, 3))
+    pos[5] = [1e8, 0, 0]
+    m = np.full(4000, 1.0 / 4000)
+    a, p = gravity(pos, m, 1e-8, 1.0, theta=0.7)
+    ad, pd = gravity_direct(pos, m, 1e-8, 1.0)
+    assert np.all(np.isfinite(a))
+    err = np.linalg.norm(a - ad, axis=1) / np.linalg.norm(ad, axis=1)
+    assert np.sqrt((err ** 2).mean()) < 1e-2
+    assert a[5, 0] == pytest.approx(-(1 - 1 / 4000) / 1e16, rel=1e-6)
+    # NaN -> ValueError naming the input
+    pos = rng.normal(size=(100, 3))
+    pos[3, 0] = np.nan
+    with pytest.raises(ValueError, match="positions"):
+        gravity(pos, np.ones(100), EPS, 1.0)
+    with pytest.raises(ValueError, match="positions"):
+        gravity_direct(pos, np.ones(100), EPS, 1.0)
+    mm = np.ones(100)
+    mm[4] = np.inf
+    with pytest.raises(ValueError, match="masses"):
+        gravity(rng.normal(size=(100, 3)), mm, EPS, 1.0)
+
+
+def test_theta_warning():
+    assert theta_warning(0.7) is None
+    w = theta_warning(1.8)
+    assert "docs/accuracy.md" in w and "40-200%" in w
+    # accepted, just less accurate
+    pos, m = _set("plummer", 2000)
+    a, _ = gravity(pos, m, EPS, 1.0, theta=1.8)
+    assert np.all(np.isfinite(a))
+    with pytest.raises(ValueError, match="theta"):
+        gravity(pos, m, EPS, 1.0, theta=-1.0)
+
+
+def test_thread_count_independent():
+    pos, m = _set("plummer", 8000)
+    nt = numba.get_num_threads()
+    t = build_tree(pos, m, 3)
+    a2, p2 = gravity_tree(t, pos, m, EPS, 1.0, 0.7)
+    numba.set_num_threads(1)
+    try:
+        t1 = build_tree(pos, m, 3)
+        a1, p1 = gravity_tree(t1, pos, m, EPS, 1.0, 0.7)
+    finally:
+        numba.set_num_threads(nt)
+    assert np.array_equal(a1, a2) and np.array_equal(p1, p2)
