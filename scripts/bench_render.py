@@ -6,7 +6,8 @@ Makes a Plummer sphere (M = a = 1, G = 1) with H = 2 * 1.2 * (m / rho)^(1/3) fro
 analytic density (about 58 neighbours inside H), projects it along z onto a res x res grid
 covering [-2, 2]^2 with sphsim.render.interpolate.project and with sarracen's
 interpolate_3d_proj (cubic spline, h = H / 2, normalize=False), and prints the time per
-projection (after a warm-up call) and the median relative difference of the two images
+projection (best of --repeat after a warm-up call; wall and CPU seconds summed over
+threads, the latter robust on a shared machine) and the median relative difference of the two images
 over pixels where both are > 0. sarracen is imported lazily: it is a bench-only extra.
 """
 from __future__ import annotations
@@ -35,13 +36,15 @@ def plummer(n, seed=1):
 
 
 def timeit(fn, repeat):
+    """(best wall seconds, best CPU seconds summed over threads, result) after a warm-up."""
     fn()
-    best = np.inf
+    best, cpu = np.inf, np.inf
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         best = min(best, time.perf_counter() - t)
-    return best, out
+        cpu = min(cpu, time.process_time() - c)
+    return best, cpu, out
 
 
 def main():
@@ -57,10 +60,10 @@ def main():
     L = 2.0
     for n in args.n:
         pos, m, rho, H = plummer(n)
-        t_ours, (img, ext) = timeit(lambda: project(pos[:, 0], pos[:, 1], H, m, (-L, L, -L, L), args.res), args.repeat)
+        t_ours, c_ours, (img, ext) = timeit(lambda: project(pos[:, 0], pos[:, 1], H, m, (-L, L, -L, L), args.res), args.repeat)
         dx = (ext[1] - ext[0]) / img.shape[1]
         inside = (np.abs(pos[:, 0]) < L) & (np.abs(pos[:, 1]) < L)
-        line = f"n={n:>8d}  sphsim {t_ours:8.4f} s"
+        line = f"n={n:>8d}  sphsim {t_ours:8.4f} s (cpu {c_ours:8.4f} s)"
         line += f"  mass(image)/mass(centres in field) = {img.sum() * dx * dx / m[inside].sum():.5f}"
         if not args.no_sarracen:
             import pandas as pd
@@ -70,10 +73,10 @@ def main():
             sdf.kernel = sarracen.kernels.CubicSplineKernel()
             run = lambda: sarracen.interpolate.interpolate_3d_proj(sdf, "rho", x_pixels=args.res, y_pixels=args.res, xlim=(-L, L),
                                               ylim=(-L, L), normalize=False, backend="cpu")
-            t_s, simg = timeit(run, args.repeat)
+            t_s, c_s, simg = timeit(run, args.repeat)
             both = (img > 0) & (simg > 0)
             rel = np.abs(img[both] - simg[both]) / simg[both]
-            line += f"  sarracen {t_s:8.4f} s  speedup {t_s / t_ours:5.2f}x  median |rel diff| {np.median(rel):.2e}"
+            line += f"  sarracen {t_s:8.4f} s (cpu {c_s:8.4f} s)  speedup {t_s / t_ours:5.2f}x (cpu {c_s / c_ours:5.2f}x)  median |rel diff| {np.median(rel):.2e}"
             line += f"  p90 {np.percentile(rel, 90):.2e}"
         print(line, flush=True)
 

@@ -11,7 +11,7 @@ scale bar, time label and sink markers.
 * Colour limits are the same for every frame of a run (no flicker): unless given, they come
   from a sample of snapshots that always includes the first and the last (at most 5, evenly
   spaced): vmax = the largest 99.9th percentile and vmin = the smallest 1st percentile of
-  the positive pixels, floored at vmax * 1e-6 (particles mode: the min and max particle
+  the positive pixels, floored at vmax * 1e-4 (particles mode: the min and max particle
   density). The scale is logarithmic unless ``--vmin`` is <= 0.
 * ``--jobs N`` renders frames in N processes (each running Numba with cores/N threads).
 """
@@ -195,7 +195,7 @@ def display_units(units, quantity: str, mode: str, ndim: int):
     if mode == "projection" and quantity != "column_density":
         qname = f"density-weighted {qname}"
     surface = quantity == "column_density" or (ndim == 2 and quantity == "density")
-    if ndim == 2 and quantity == "column_density":
+    if ndim == 2 and quantity in ("column_density", "density"):
         qname = "surface density"
     if units.is_code:
         return 1.0, f"{qname} [code units]"
@@ -226,7 +226,8 @@ def compute_map(snap, view: View, opts: RenderOptions):
     kernel = snap.kernel if snap.kernel.lower() in interp.kernel_names() else "cubic_spline"
     ndim = 2 if snap.ndim == 2 else 3
     if opts.mode == "particles":
-        img, _, ext = disc_map(u, v, d, g.h, g.rho, ext, opts.resolution)
+        # 2D runs have no depth: denser discs are drawn over thinner ones instead
+        img, _, ext = disc_map(u, v, g.rho if ndim == 2 else d, g.h, g.rho, ext, opts.resolution)
     elif ndim == 2:  # 2D runs: the 2D kernel gives surface density directly (any mode)
         vals = None if q in ("column_density", "density") else particle_values(snap, q)
         img, ext = interp.project(u, v, g.h, g.mass, ext, opts.resolution, values=vals,
@@ -263,7 +264,7 @@ def auto_limits(maps_and_snaps, opts: RenderOptions, factor: float):
         return 1e-3, 1.0
     vmax = float(max(his))
     vmin = float(min(los))
-    vmin = max(vmin, vmax * 1e-6)
+    vmin = max(vmin, vmax * 1e-4)
     if not vmax > vmin * (1 + 1e-3):   # (nearly) uniform map: centre it in a factor-4 range
         vmin, vmax = vmax / 2.0, vmax * 2.0
     return vmin, vmax

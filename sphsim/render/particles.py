@@ -9,6 +9,7 @@ shows. The map holds that particle's density (0 where no disc falls) and is colo
 the other modes, with the ``seed`` colour map (pure red (1, 0, 0) at the lowest density to
 pure yellow (1, 1, 0) at the highest, on a log scale by default) and a black background.
 Ties in depth go to the lower particle index, so the image does not depend on threads.
+2D runs have no depth: there the denser particle is drawn on top (depth = density).
 """
 from __future__ import annotations
 
