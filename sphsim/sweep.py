@@ -224,9 +224,10 @@ def run_point(config: str, pointdir: str, sets: list[str], action: str, threads:
     """Run one point (in a Dask worker): ``sphsim run CONFIG --out POINTDIR --set ... --quiet``
     as a subprocess with NUMBA_NUM_THREADS=threads; write POINTDIR/.sweep_done; return it."""
     os.makedirs(pointdir, exist_ok=True)
-    for p in (DONE,):
-        if os.path.exists(os.path.join(pointdir, p)):
-            os.remove(os.path.join(pointdir, p))
+    if os.path.exists(os.path.join(pointdir, DONE)):
+        os.remove(os.path.join(pointdir, DONE))
+    _wait_for_lock(pointdir)
+    action = run_action(pointdir)  # decided here: a task Dask retries after a worker died resumes
     cmd = [sys.executable, "-c", "from sphsim.sweep import _child; _child()", "run", config,
            "--out", pointdir, "--quiet"]
     for s in sets:
@@ -262,6 +263,14 @@ def run_point(config: str, pointdir: str, sets: list[str], action: str, threads:
     except OSError:
         pass
     return res
+
+
+def run_action(pointdir: str) -> str:
+    """resume (a checkpoint exists), overwrite (a run without checkpoint), or fresh."""
+    from sphsim.io.checkpoint import latest_checkpoint
+    if not os.path.exists(os.path.join(pointdir, "config.yaml")):
+        return "fresh"
+    return "resume" if latest_checkpoint(os.path.join(pointdir, "checkpoints")) is not None else "overwrite"
 
 
 def _message(err: str, pointdir: str, code: int) -> str:
@@ -414,16 +423,21 @@ def _pid_alive(pid: int) -> bool:
         return True
 
 
-def _wait_for_lock(p: Point, echo, timeout: float = 300.0) -> None:
-    lk = _read_json(os.path.join(p.dir, LOCK))
+def _wait_for_lock(pointdir: str, echo=None, timeout: float = 300.0) -> None:
+    """A run still alive in POINTDIR (left by a killed sweep or a dead worker, same host): ask it
+    to stop (SIGINT: it checkpoints) and wait for it; a stale lock is removed."""
+    lk = _read_json(os.path.join(pointdir, LOCK))
+    name = os.path.basename(pointdir)
     if not lk:
         return
     if lk.get("host") != socket.gethostname():
-        echo(f"warning: {p.name}: lock from host {lk.get('host')} (pid {lk.get('pid')}); assuming it is stale")
+        if echo:
+            echo(f"warning: {name}: lock from host {lk.get('host')} (pid {lk.get('pid')}); assuming it is stale")
         return
     pid = int(lk.get("pid", -1))
     if pid > 0 and _pid_alive(pid):
-        echo(f"{p.name}: waiting for a run left by an earlier sweep (pid {pid}) to stop")
+        if echo:
+            echo(f"{name}: waiting for a run left by an earlier sweep (pid {pid}) to stop")
         try:
             os.kill(pid, signal.SIGINT)  # it writes a checkpoint and exits 130
         except OSError:
@@ -432,7 +446,7 @@ def _wait_for_lock(p: Point, echo, timeout: float = 300.0) -> None:
         while _pid_alive(pid) and time.time() - t0 < timeout:
             time.sleep(0.2)
     try:
-        os.remove(os.path.join(p.dir, LOCK))
+        os.remove(os.path.join(pointdir, LOCK))
     except OSError:
         pass
 
@@ -469,18 +483,12 @@ def decide(p: Point) -> None:
         return
     done = _read_json(os.path.join(p.dir, DONE))
     has_cfg = os.path.exists(os.path.join(p.dir, "config.yaml"))
-    from sphsim.io.checkpoint import latest_checkpoint
-    has_ck = latest_checkpoint(os.path.join(p.dir, "checkpoints")) is not None if has_cfg else False
     if done and has_cfg and done.get("exit_code") in (0, 3) and done.get("t_end") == p.t_end:
         p.action = "skip"
         p.row = {"status": STATUS[done["exit_code"]], "message": done.get("message", "")}
         p.row.update(point_row(p.dir))
-    elif has_ck:
-        p.action = "resume"
-    elif has_cfg:
-        p.action = "overwrite"
     else:
-        p.action = "fresh"
+        p.action = run_action(p.dir)
     if p.action != "skip":
         p.row = {"status": "pending"}
 
@@ -537,7 +545,7 @@ def sweep_cmd(
         if p.action == "invalid":
             echo(f"failed {p.name}: {p.error}")
             continue
-        _wait_for_lock(p, echo)
+        _wait_for_lock(p.dir, echo)
         decide(p)
         if p.action == "skip":
             echo(f"skip {p.name}: already {p.row['status']}")
@@ -547,6 +555,9 @@ def sweep_cmd(
     if todo:
         interrupted = _execute(todo, points, keys, summary, config_abs, set_ or [], workers, threads_per_run,
                                scheduler, max_steps, quiet, echo)
+    for p in points:
+        if p.row.get("status") == "interrupted":  # what the run got to before it stopped
+            p.row.update(point_row(p.dir))
     write_summary(summary, keys, points)
     counts: dict = {}
     for p in points:
