@@ -1,0 +1,68 @@
+"""Individual (block) time steps: equivalence with the global integrator, and savings."""
+import numpy as np
+import pytest
+
+from sphsim import integrate
+from sphsim.io.diagnostics import read_diagnostics
+from sphsim.io.snapshot import read_snapshot
+from tests.conftest import write_yaml
+
+SCENE = """
+scenario: uniform_sphere
+initial_conditions: {n_particles: 300, internal_energy: 0.2, seed: 4}
+physics:
+  gravity: {method: tree, theta: 0.6, softening: 0.02}
+  hydro: {n_neighbours: 40}
+time: {t_end: 0.04}
+output: {snapshot_dt: 0.02}
+"""
+
+
+def test_all_on_smallest_rung_equals_global(tmp_path, cli):
+    cfg = write_yaml(tmp_path / "s.yaml", SCENE)
+    r = cli("run", cfg, "--out", str(tmp_path / "g"), "--quiet", "--set", "integrator.dt_max=0.005")
+    assert r.returncode == 0, r.stderr
+    r = cli("run", cfg, "--out", str(tmp_path / "i"), "--quiet", "--set", "integrator.timesteps=individual",
+            "--set", "integrator.max_rungs=2", "--set", "integrator.min_rung=2", "--set", "integrator.dt_max=0.02")
+    assert r.returncode == 0, r.stderr
+    a = read_snapshot(str(tmp_path / "g/snapshots/snapshot_0002.hdf5"))
+    b = read_snapshot(str(tmp_path / "i/snapshots/snapshot_0002.hdf5"))
+    assert a.time == pytest.approx(b.time, abs=1e-15)
+    for f in ("pos", "vel", "u", "rho", "h"):
+        x, y = getattr(a.gas, f), getattr(b.gas, f)
+        assert np.max(np.abs(x - y)) <= 1e-13 * max(np.max(np.abs(x)), 1.0), f
+    d = read_diagnostics(str(tmp_path / "i/diagnostics.csv"))
+    assert list(d["n_substeps"][1:]) == [4, 4] and list(d["max_rung"][1:]) == [2, 2]
+
+
+def test_rungs_for_power_of_two():
+    dts = np.array([1.0, 0.5, 0.49, 0.126, 1e-9, np.inf])
+    r = integrate.rungs_for(dts, 1.0, 10)
+    assert list(r) == [0, 1, 2, 3, 10, 0]
+    assert np.all(1.0 / 2.0 ** r[:4] <= dts[:4])
+
+
+def test_limiter_bounds_rung_jumps():
+    # a chain of particles, each the neighbour of the next: rung jumps limited to 2
+    n = 6
+    rung = np.array([8, 0, 0, 0, 0, 0])
+    offs = np.arange(0, 2 * n + 1, 2)[: n + 1]
+    idx = np.array([[max(i - 1, 0), min(i + 1, n - 1)] for i in range(n)]).ravel()
+    out = integrate.limit_rungs(rung, np.arange(n), offs, idx, max_jump=2, passes=10)
+    assert list(out) == [8, 6, 4, 2, 0, 0]
+
+
+def test_individual_steps_save_updates_on_condensed_cloud(tmp_path, cli):
+    base = ["--quiet", "--set", "initial_conditions.n_particles=800", "--set", "time.t_end=0.8",
+            "--set", "output.snapshot_dt=0.4"]
+    from tests.conftest import ROOT
+    cfg = f"{ROOT}/configs/evrard.yaml"
+    r = cli("run", cfg, "--out", str(tmp_path / "g"), *base)
+    assert r.returncode == 0, r.stderr
+    r = cli("run", cfg, "--out", str(tmp_path / "i"), *base, "--set", "integrator.timesteps=individual")
+    assert r.returncode == 0, r.stderr
+    g = read_diagnostics(str(tmp_path / "g/diagnostics.csv"))
+    i = read_diagnostics(str(tmp_path / "i/diagnostics.csv"))
+    assert i["max_rung"].max() >= 2                      # a real hierarchy was used
+    assert i["n_active"][1:].sum() < 0.7 * g["n_active"][1:].sum()
+    assert i["energy_error"][-1] < 1e-2
