@@ -27,6 +27,14 @@ class ForceStats:
         self.calls[phase] = self.calls.get(phase, 0) + 1
 
 
+# config keys of physics.external_potential -> parameter names of sphsim.physics.potentials
+_POT_KEYS = {"M": "mass", "M_s": "mass", "a": "a", "r_s": "a", "rc": "a", "b": "b", "v0": "v0", "q": "q"}
+
+
+def pack_potential(ext: dict, names) -> np.ndarray:
+    return np.array([float(ext[_POT_KEYS[n]]) for n in names], dtype=np.float64)
+
+
 class ForceCalculator:
     def __init__(self, cfg: dict, G: float, box: np.ndarray):
         ph = cfg["physics"]
@@ -48,8 +56,8 @@ class ForceCalculator:
             self.eos_id = eos.EOS_TYPES[self.ecfg["type"]]
         if self.ext is not None:
             from sphsim.physics import potentials
-            self.ext_id = potentials.POTENTIALS[self.ext["type"]]
-            self.ext_params = potentials.pack_params(self.ext)
+            self.ext_id = potentials.kind_id(self.ext["type"])
+            self.ext_params = pack_potential(self.ext, potentials.PARAMS[self.ext["type"]])
         self.pot_ext = None
 
     # ------------------------------------------------------------------------------
