@@ -166,13 +166,18 @@ def _sub_factor(H, dx):
 
 
 @njit(cache=True, parallel=True)
-def _norms(x, y, H, xmin, ymin, dx, tab):
-    """Inverse of each particle's sampled footprint sum (area-weighted), or 1."""
+def _norms(x, y, H, xmin, ymin, dx, nx, ny, tab):
+    """Inverse of each particle's sampled footprint sum (area-weighted), or 1 (also for
+    particles that do not reach the field)."""
     n = x.shape[0]
     out = np.ones(n)
+    xmax = xmin + nx * dx
+    ymax = ymin + ny * dx
     for i in prange(n):
         m = _sub_factor(H[i], dx)
         if m == 0:
+            continue
+        if x[i] + H[i] < xmin or x[i] - H[i] > xmax or y[i] + H[i] < ymin or y[i] - H[i] > ymax:
             continue
         ds = dx / m
         if H[i] / ds > NORM_CAP:
@@ -371,7 +376,7 @@ def project(x, y, h, weight, extent, resolution, values=None, kernel="cubic_spli
     _, F = kernel_tables(kernel, ndim)
     use_a = values is not None
     a = _f64(values) if use_a else np.zeros(1)
-    norm = _norms(x, y, h, ext[0], ext[2], dx, F)
+    norm = _norms(x, y, h, ext[0], ext[2], dx, nx, ny, F)
     band_rows, nbands, start, idx = _bands(y, h, ext[2], dx, ny)
     img_w, img_a = _project_kernel(x, y, h, weight, a, use_a, ext[0], ext[2], dx, nx, ny, F,
                                    norm, band_rows, nbands, start, idx)
