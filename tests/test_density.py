@@ -157,3 +157,11 @@ def test_too_few_neighbours_is_value_error():
     pos = cubic_lattice(5, 3)
     with pytest.raises(ValueError, match="n_neighbours"):
         run(pos, np.ones(len(pos)), 3, 0, 8, [1, 1, 1])
+
+
+def test_periodic_box_too_small_for_h_is_value_error():
+    # thin periodic slab: H ~ 2.4 spacings > half the 2-spacing-thick period
+    pos = cubic_lattice(10, 3)
+    pos = pos[pos[:, 2] < 0.2]
+    with pytest.raises(ValueError, match="half the periodic"):
+        run(pos, np.full(len(pos), 1e-3), 3, 0, 58, [1.0, 1.0, 0.2])

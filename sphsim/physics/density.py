@@ -20,7 +20,9 @@ particles, never Python loops over particles).
 
 Edge cases: a particle with fewer neighbours than asked (isolated; e.g. N = 1) has no root
 below ``h_max``; its H is capped at ``h_max`` (default: twice the extent of the particle
-distribution, at most half the smallest periodic period) and rho is the kernel sum there
+distribution, at most half the smallest periodic period; reaching that periodic cap with at
+least ``n_neighbours`` particles in the box is a ValueError, since minimum-image sums would be
+wrong) and rho is the kernel sum there
 (for N = 1 the self contribution m C_d w(0) / h_max^d), Omega = 1.  Exact duplicates are
 ordinary neighbours at r = 0.  ``adaptive=False`` (fixed-h / seed mode) keeps H and returns
 Omega = 1 (H does not depend on rho).
@@ -213,6 +215,8 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
         def gather(pos_, q_, r_, b_):
             return _ng(tree, pos_, q_, r_, b_)
     hmax = float(h_max) if h_max is not None else default_hmax(pos, ndim, boxa)
+    per = [boxa[k] for k in range(ndim) if boxa[k] > 0.0]
+    periodic_cap = h_max is None and len(per) > 0 and hmax == 0.5 * min(per)
     bad = ~(H > 0.0) | ~np.isfinite(H)
     if np.any(bad):
         g = initial_guess(pos, mass, ndim, boxa, eta)
@@ -232,6 +236,13 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
         _solve(active, pos, mass, H, rs, np.asarray(offs, dtype=np.int64),
                np.asarray(nbr, dtype=np.int64), eta, ndim, kid, boxa, float(tol),
                int(max_iter), hmax, bool(adaptive), rho, omega, nneigh, status)
+        if periodic_cap and n >= n_neighbours and np.any(status == ST_CAPPED):
+            k = int(active[np.argmax(status == ST_CAPPED)])
+            raise ValueError(
+                f"physics.hydro: the smoothing length of particle {k} reaches half the periodic "
+                f"period ({hmax:.4g}), where minimum-image neighbour sums become wrong; use more "
+                f"particles (initial_conditions.n_particles), a larger periodic box / cross-section "
+                f"(domain.box_size), or fewer physics.hydro.n_neighbours")
         active = active[status == ST_MORE]
         if active.shape[0] == 0:
             break
