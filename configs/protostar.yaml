@@ -49,7 +49,7 @@ physics:
 integrator:
   courant: 0.3                   # dt <= 0.3 h / v_signal
   eta_accel: 0.05                # dt <= sqrt(0.05 h / |a|)
-  timesteps: global              # one step for all (individual block steps: see README)
+  timesteps: global              # one step for all particles (individual: block steps)
 time:
   t_end: 12000.0                 # ~ 2.1 t_ff [yr]: collapse, sink, disk assembled
 output:
