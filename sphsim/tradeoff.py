@@ -299,7 +299,7 @@ def plot_tradeoff(rs: list[dict], path: str, title: str = "", time_unit: str = "
     colors = {"reference": "k", "config": "tab:gray", "theta": "tab:blue", "courant": "tab:orange",
               "n_neighbours": "tab:green"}
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
-    tiny = 1e-16
+    tiny = 1e-10  # errors below are drawn at this floor (e.g. a setting identical to the reference)
 
     def panel(ax, sub, xkey, ykey, xlabel, ylabel):
         if not sub:
@@ -321,8 +321,10 @@ def plot_tradeoff(rs: list[dict], path: str, title: str = "", time_unit: str = "
             ax.scatter(x[pf], y[pf], facecolors="none", edgecolors="tab:red", s=160, zorder=4)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        from matplotlib.ticker import NullFormatter
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel)
+        ax.set_ylabel(ylabel + f" (floor {tiny:g})")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
 
