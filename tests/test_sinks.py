@@ -299,10 +299,10 @@ def _run(tmp_path, name, text, max_steps=None):
 COLD = """
 scenario: uniform_sphere
 units: code
-initial_conditions: {{n_particles: {n}, seed: 3, internal_energy: {u}}}
+initial_conditions: {{n_particles: {n}, seed: 3, internal_energy: {u}, placement: close_packed}}
 physics:
   gravity: {{softening: 0.01}}
-  eos: {{type: adiabatic}}
+  eos: {{type: {eos}, cs: {cs}}}
   sinks: {{enabled: true, density_threshold: {thr}, accretion_radius: 0.1}}
 time: {{t_end: {t_end}}}
 output: {{snapshot_dt: 0.2}}
@@ -312,42 +312,45 @@ T_FF = np.pi / 2 * np.sqrt(1.0 / 2.0)   # 1.1107 for M = R = G = 1
 
 
 def test_cold_uniform_sphere_forms_one_central_sink(tmp_path):
-    sim, res, d = _run(tmp_path, "cold", COLD.format(n=1000, u=1e-3, thr=20.0, t_end=round(1.2 * T_FF, 4)))
+    # isothermal, cs = 0.1 (E_therm / |E_grav| = 0.025 at the start), lattice placement (no
+    # Poisson seeds for fragmentation); threshold ~ 80 x the initial density 3 / (4 pi)
+    sim, res, d = _run(tmp_path, "cold", COLD.format(n=1000, u=0.015, eos="isothermal", cs=0.1, thr=20.0,
+                                                      t_end=round(1.1 * T_FF, 4)))
     assert res.exit_code == 0
     assert sim.sinks.n == 1
     assert np.linalg.norm(sim.sinks.pos[0]) < 0.1
     t_form = d["time"][np.argmax(d["n_sink"] > 0)]
-    assert 0.7 * T_FF < t_form < 1.2 * T_FF
-    assert np.all(d["n_sink"] <= 1)
+    assert 0.7 * T_FF < t_form < 1.1 * T_FF
+    assert np.all(d["n_sink"] <= 1) and sim.gas.n < 1000
     # conservation through creation and accretion, as the run's own diagnostics see it
     assert np.max(np.abs(d["mass"] - d["mass"][0])) < 1e-12
     assert sim.sinks.mass[0] > 0.1
 
 
-def test_stable_cloud_forms_no_sink(tmp_path):
-    try:
-        from sphsim.scenarios import polytrope  # noqa: F401
-        have = True
-    except ImportError:
-        have = False
-    if have:
-        text = """
+def test_stable_polytrope_forms_no_sink(tmp_path):
+    """n = 1 polytrope in equilibrium (rho_c = pi/4): with the threshold *below* the central
+    density the centre is a candidate every step, so only the Bate et al. energy checks
+    (alpha = E_therm / |E_grav| >> 1/2 for a pressure-supported core) keep it gas."""
+    text = """
 scenario: polytrope
 units: code
-initial_conditions: {n_particles: 1000, seed: 3}
+initial_conditions: {n_particles: 1000, seed: 3, placement: close_packed}
 physics:
   gravity: {softening: 0.01}
-  eos: {type: polytropic, gamma: 2.0}
-  sinks: {enabled: true, density_threshold: 2.0, accretion_radius: 0.1}
-time: {t_end: 1.0}
+  eos: {type: polytropic, K: 0.63662, gamma: 2.0}
+  sinks: {enabled: true, density_threshold: 0.4, accretion_radius: 0.1}
+time: {t_end: 0.5}
 output: {snapshot_dt: 0.25}
 """
-    else:
-        # stand-in: a sphere with more thermal than gravitational energy (u = 1 >> 0.6 G M / R)
-        text = COLD.format(n=1000, u=1.0, thr=2.0, t_end=1.0)
     sim, res, d = _run(tmp_path, "stable", text)
     assert res.exit_code == 0
+    assert np.all(d["rho_max"] > 0.4)          # creation was attempted at every step
     assert np.all(d["n_sink"] == 0)
+    # the same star without the energy checks does get a sink: the test can fail
+    sim2, _, d2 = _run(tmp_path, "stable_nocheck", text.replace("accretion_radius: 0.1}",
+                                                              "accretion_radius: 0.1, check_bound: false}"),
+                       max_steps=3)
+    assert sim2.sinks.n >= 1
 
 
 @pytest.mark.slow
