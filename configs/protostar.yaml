@@ -40,7 +40,7 @@ physics:
     switch: balsara              # limits viscous angular-momentum transport in the disk
   sinks:
     enabled: true                # the protostar forms as a sink
-    density_threshold: 1.6837e-6 # 1e-12 g/cm^3 in msun/au^3
+    density_threshold: 1.6837e-7 # 1e-13 g/cm^3 in msun/au^3 (10 rho_crit)
     accretion_radius: 50.0       # [au]; the disk extends from here to ~ 360 au
     strict: false                # accrete every particle entering the radius
     merge: true                  # merge sinks that overlap and are bound
