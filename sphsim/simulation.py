@@ -462,6 +462,7 @@ class Simulation:
         cfg = self.cfg
         self._wall0 = _time.perf_counter()
         self._last_ckpt_wall = self._wall0
+        self._last_status = self._wall0
         t_end = float(cfg["time"]["t_end"])
         ck_wall = float(cfg["output"]["checkpoint_wall_s"])
         self.diag = DiagnosticsWriter(os.path.join(self.outdir, "diagnostics.csv"),
@@ -536,6 +537,10 @@ class Simulation:
                 if prog is not None:
                     prog.update(self._task, completed=min(self.t - self.t_start, t_end - self.t_start),
                                 description=self._desc())
+                elif self.log_stdout and _time.perf_counter() - self._last_status > 10.0:
+                    self._last_status = _time.perf_counter()
+                    self.log(f"  {self._desc()} dt={self.dt_last:.3g} ({100 * (self.t - self.t_start) / max(t_end - self.t_start, 1e-300):.1f}%, "
+                             f"wall {self.wall():.0f} s)")
         except Unphysical as e:
             code, msg = 3, f"unphysical state: {e}"
         except KeyboardInterrupt:
