@@ -188,11 +188,22 @@ def check_keys(base_cfg: dict, keys: list[str], set_keys: list[str]) -> None:
 
 # ------------------------------------------------------------------------- worker side
 def _child() -> None:
-    """Entry point of a run subprocess: die with the worker thread that started it (Linux
-    PR_SET_PDEATHSIG -> SIGINT, so the run writes a checkpoint), then ``sphsim run ...``."""
+    """Entry point of a run subprocess: stop with the worker that started it, then ``sphsim run``.
+
+    Linux PR_SET_PDEATHSIG delivers SIGUSR1 when the parent thread dies -- once per thread of
+    the dying worker, as the child is reparented from thread to thread -- so the handler turns
+    the first one into a single SIGINT (the run writes a checkpoint and exits 130) and ignores
+    the rest (a second SIGINT would abort the run while it writes that checkpoint)."""
+    fired = []
+
+    def on_parent_death(signum, frame):
+        if not fired:
+            fired.append(signum)
+            os.kill(os.getpid(), signal.SIGINT)
     try:
+        signal.signal(signal.SIGUSR1, on_parent_death)
         import ctypes
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGINT))  # PR_SET_PDEATHSIG
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGUSR1))  # PR_SET_PDEATHSIG
         if os.getppid() != int(os.environ.get("SPHSIM_SWEEP_PARENT", os.getppid())):
             sys.exit(130)  # the parent died before prctl took effect
     except (AttributeError, OSError):
@@ -247,7 +258,8 @@ def run_point(config: str, pointdir: str, sets: list[str], action: str, threads:
         logf.write(f"$ {' '.join(cmd[3:])}  # {action}, NUMBA_NUM_THREADS={t}, host {socket.gethostname()}\n")
         logf.flush()
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.PIPE, text=True, env=env,
-                                cwd=cwd if cwd and os.path.isdir(cwd) else None)
+                                cwd=cwd if cwd and os.path.isdir(cwd) else None,
+                                start_new_session=True)  # a terminal's Ctrl-C reaches it only via its worker
         _write_json(os.path.join(pointdir, LOCK), {"host": socket.gethostname(), "pid": proc.pid})
         _, err = proc.communicate()
         logf.write(err)
@@ -438,12 +450,14 @@ def _wait_for_lock(pointdir: str, echo=None, timeout: float = 300.0) -> None:
     if pid > 0 and _pid_alive(pid):
         if echo:
             echo(f"{name}: waiting for a run left by an earlier sweep (pid {pid}) to stop")
-        try:
-            os.kill(pid, signal.SIGINT)  # it writes a checkpoint and exits 130
-        except OSError:
-            pass
-        t0 = time.time()
+        t0, asked = time.time(), False
         while _pid_alive(pid) and time.time() - t0 < timeout:
+            if not asked and time.time() - t0 > 10:  # an orphan normally stops by itself (PDEATHSIG)
+                asked = True
+                try:
+                    os.kill(pid, signal.SIGINT)  # it writes a checkpoint and exits 130
+                except OSError:
+                    pass
             time.sleep(0.2)
     try:
         os.remove(os.path.join(pointdir, LOCK))

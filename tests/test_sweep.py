@@ -185,3 +185,32 @@ def test_killed_sweep_resumes_on_rerun(tmp_path):
         st = read_diagnostics(os.path.join(d, "diagnostics.csv"))["step"]
         np.testing.assert_array_equal(st, np.arange(st.size))
     assert resumed >= 1
+
+
+@pytest.mark.slow
+def test_sigterm_stops_runs_with_checkpoint_and_rerun_resumes(tmp_path):
+    """SIGTERM to the sweep alone (as scancel does): exit 130, every running point got SIGINT
+    (PR_SET_PDEATHSIG when its worker stopped) and wrote an exit checkpoint; the rerun resumes."""
+    cfg = write_yaml(tmp_path / "long.yaml", LONG)
+    out = str(tmp_path / "sw")
+    args = ["sweep", cfg, "--grid", "physics.eos.K=0.2,0.5", "--out", out, "--workers", "2"]
+    p = subprocess.Popen([sys.executable, "-m", "sphsim.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    t0 = time.time()
+    while time.time() - t0 < 120 and p.poll() is None:
+        cks = glob.glob(os.path.join(out, "physics*", "checkpoints", "checkpoint_*.hdf5"))
+        if len({os.path.dirname(c) for c in cks if not c.endswith("_0000000000.hdf5")}) == 2:
+            break
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    o, _ = p.communicate(timeout=120)
+    assert p.returncode == 130, o
+    time.sleep(1.0)
+    assert [row["status"] for row in rows(out)] == ["interrupted", "interrupted"]
+    for d in glob.glob(os.path.join(out, "physics*")):
+        with open(os.path.join(d, "log.txt")) as f:
+            assert "interrupted at step" in f.read()
+    r = run_cli(*args)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.count("resume physics.eos.K=") == 2
+    assert [row["status"] for row in rows(out)] == ["finished", "finished"]
