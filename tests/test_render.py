@@ -98,7 +98,7 @@ def test_projection_conserves_mass_in_field():
     R = 1.01 * np.max(np.abs(pos[:, :2]) + H[:, None])
     img, ext = I.project(pos[:, 0], pos[:, 1], H, m, (-R, R, -R, R), 200)
     dx = (ext[1] - ext[0]) / img.shape[1]
-    assert abs(img.sum() * dx * dx - m.sum()) < 1e-6
+    assert abs(img.sum() * dx * dx - m.sum()) < 1e-5
     # a sub-field: the gas mass whose centres lie inside it, to 1%
     L = 1.5
     img, ext = I.project(pos[:, 0], pos[:, 1], H, m, (-L, L, -L, L), 128)
@@ -107,14 +107,15 @@ def test_projection_conserves_mass_in_field():
     assert abs(img.sum() * dx * dx / m[inside].sum() - 1) < 0.01
 
 
-@pytest.mark.parametrize("H", [1e-4, 0.03, 0.2, 3.0, 40.0])
+@pytest.mark.parametrize("H", [1e-4, 0.03, 0.2, 3.0, 17.0, 40.0])
 def test_projection_exact_mass_any_particle_size(H):
-    """A particle of any size deposits exactly its mass; half of it across an edge."""
+    """A particle of any size deposits its mass (exactly when smaller than 4 pixels, to
+    < 7e-5 otherwise); half of it across an edge."""
     rng = np.random.default_rng(3)
     for _ in range(5):
         x, y = rng.uniform(-5, 5, 2)
         img, ext = I.project([x], [y], [H], [2.0], (-100, 100, -100, 100), 50)
-        assert img.sum() * (200 / 50) ** 2 == pytest.approx(2.0, rel=1e-6)
+        assert img.sum() * (200 / 50) ** 2 == pytest.approx(2.0, rel=1e-12 if H < 16 else 7e-5)
     # straddling the left edge of the field symmetrically: half the mass inside
     img, ext = I.project([-100.0], [0.0], [H * 1e-3 + 5.0], [1.0], (-100, 100, -100, 100), 50)
     assert img.sum() * 16 == pytest.approx(0.5, abs=2e-3)

@@ -14,11 +14,12 @@ so ``F = w_2D`` and the same routine renders 2D runs directly.
 
 Small particles: each pixel value is the *pixel average* of the column. A particle whose H is
 not at least ``NSUB`` pixels across is sampled on a sub-grid of ``m x m`` points per pixel
-(``m = ceil(NSUB dx / H)``), and the sampled weights of every particle are normalised so that
-their sum over the particle's full footprint is exactly 1: the mass a particle deposits is
-exactly ``m_j`` times the fraction of its footprint inside the field, whatever its size
-(the conservation property of Petkova, Laibe & Bonnell 2018, obtained by normalisation
-rather than analytic pixel integrals).
+(``m = ceil(NSUB dx / H)``), and the sampled weights of such a particle are normalised so
+that their sum over its full footprint is exactly 1: it deposits exactly ``m_j`` times the
+fraction of its footprint inside the field, however small it is (the conservation property
+of Petkova, Laibe & Bonnell 2018, obtained by normalisation rather than analytic pixel
+integrals). Particles at least NSUB pixels across are sampled at pixel centres, which
+integrates the smooth F to better than 7e-5 (3e-6 from 8 pixels on).
 
 Density-weighted projection of a quantity A (Price 2007 eq. 32):
 ``<A> = sum_j m_j A_j F_j / H_j^2 / sum_j m_j F_j / H_j^2``.
@@ -41,8 +42,9 @@ from numba import njit, prange
 
 NSUB = 4          # minimum samples per kernel support radius H
 NTAB = 4096       # table entries in q^2
-NORM_CAP = 8      # particles with H / sample spacing above this are not re-normalised
-                  # (their sampled sum equals 1 to < 3e-6 anyway; 7e-5 at worst for 4)
+# Only sub-sampled particles (H < NSUB pixels) are re-normalised: a particle sampled with
+# H / spacing >= 4 already sums to 1 within 7e-5 (3e-6 beyond 8), and skipping the extra
+# footprint pass for resolved particles saves up to half the work.
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -179,9 +181,9 @@ def _norms(x, y, H, xmin, ymin, dx, nx, ny, tab):
             continue
         if x[i] + H[i] < xmin or x[i] - H[i] > xmax or y[i] + H[i] < ymin or y[i] - H[i] > ymax:
             continue
-        ds = dx / m
-        if H[i] / ds > NORM_CAP:
+        if m == 1:
             continue
+        ds = dx / m
         sx0 = int(math.floor((x[i] - H[i] - xmin) / ds))
         sx1 = int(math.floor((x[i] + H[i] - xmin) / ds))
         sy0 = int(math.floor((y[i] - H[i] - ymin) / ds))
