@@ -5,7 +5,8 @@ For a config, one knob is varied at a time from the config's own values (``--the
 span of simulated time, and is compared with a reference run (theta 0.3, courant 0.1, the
 config's other values).  Per setting it reports
 
-* cost: wall seconds per step and wall (and process CPU) seconds to reach the end time T;
+* cost: wall seconds per step (all phases, and the gravity phase alone), and wall and
+  process-CPU seconds to reach the end time T;
 * ``force_rms`` / ``force_p99``: the rms and 99th percentile of
   ``|a_tree - a_direct| / |a_direct|`` over a sample of targets, for the self-gravity at the
   first step (the initial state, softening as the run uses it), direct summation exact;
@@ -36,7 +37,7 @@ REF_THETA = 0.3
 REF_COURANT = 0.1
 
 COLUMNS = ["knob", "value", "theta", "courant", "n_neighbours", "status", "steps", "t_end", "s_per_step",
-           "wall_s", "cpu_s", "force_rms", "force_p99", "e_drift", "e_vs_ref", "p_vs_ref", "l_vs_ref"]
+           "grav_s_per_step", "cpu_s_per_step", "wall_s", "cpu_s", "force_rms", "force_p99", "e_drift", "e_vs_ref", "p_vs_ref", "l_vs_ref"]
 
 
 @dataclass
@@ -136,6 +137,7 @@ def run_setting(cfg: dict, steps: Optional[int], t_end: Optional[float], max_ste
             sim.diagnostics_row(0.0)  # sets E0
             frms, fp99 = force_error(sim, float(cfg["physics"]["gravity"]["theta"]), n_sample)
             n0 = sim.step
+            sim.forces.stats.seconds.clear()
             w0, c0 = time.perf_counter(), time.process_time()
             try:
                 while True:
@@ -161,8 +163,10 @@ def run_setting(cfg: dict, steps: Optional[int], t_end: Optional[float], max_ste
             cpu = time.process_time() - c0
             nst = sim.step - n0
             summ = _state_summary(sim)
+            gsec = sim.forces.stats.seconds.get("gravity", 0.0)
             return dict(status=status, steps=nst, t_end=float(sim.t), wall_s=wall, cpu_s=cpu,
-                        s_per_step=wall / max(nst, 1), force_rms=frms, force_p99=fp99, **summ)
+                        s_per_step=wall / max(nst, 1), grav_s_per_step=gsec / max(nst, 1),
+                        cpu_s_per_step=cpu / max(nst, 1), force_rms=frms, force_p99=fp99, **summ)
         finally:
             _close(sim)
 
@@ -243,6 +247,7 @@ def rows(settings: list[Setting]) -> list[dict]:
         r = s.result
         out.append(dict(knob=s.knob, value=s.value, theta=s.theta, courant=s.courant, n_neighbours=s.n_neighbours,
                         status=r["status"], steps=r["steps"], t_end=r["t_end"], s_per_step=r["s_per_step"],
+                        grav_s_per_step=r["grav_s_per_step"], cpu_s_per_step=r["cpu_s_per_step"],
                         wall_s=r["wall_s"], cpu_s=r["cpu_s"], force_rms=r["force_rms"], force_p99=r["force_p99"],
                         e_drift=r["e_drift"], e_vs_ref=r["e_vs_ref"], p_vs_ref=r["p_vs_ref"],
                         l_vs_ref=r["l_vs_ref"]))
@@ -260,7 +265,8 @@ def _fmt(v) -> str:
 
 
 def format_table(rs: list[dict], markdown: bool = False) -> str:
-    cols = ["knob", "theta", "courant", "n_neighbours", "steps", "s_per_step", "wall_s", "force_rms",
+    cols = ["knob", "theta", "courant", "n_neighbours", "steps", "s_per_step", "grav_s_per_step", "wall_s",
+            "cpu_s", "force_rms",
             "force_p99", "e_drift", "e_vs_ref", "p_vs_ref", "l_vs_ref", "status"]
     cells = [[_fmt(r[c]) if c != "status" else (r[c] if r[c] in ("ok",) else r[c][:30]) for c in cols] for r in rs]
     if markdown:
@@ -291,8 +297,10 @@ def _label(r: dict) -> str:
     return {"theta": "θ", "courant": "C", "n_neighbours": "nngb"}[r["knob"]] + f"={r['value']:g}"
 
 
-def plot_tradeoff(rs: list[dict], path: str, title: str = "", time_unit: str = "code units") -> None:
-    """Two log-log panels: force error vs s/step (theta rows) and energy error vs wall to T (all)."""
+def plot_tradeoff(rs: list[dict], path: str, title: str = "", time_unit: str = "code units",
+                  cost: str = "wall") -> None:
+    """Two log-log panels: force error vs gravity seconds per step (theta rows), and energy error
+    against the reference vs the cost (``wall`` or ``cpu`` seconds) to reach T (all rows)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -331,10 +339,11 @@ def plot_tradeoff(rs: list[dict], path: str, title: str = "", time_unit: str = "
     th = [r for r in rs if r["knob"] == "theta" and np.isfinite(r["force_rms"])]
     if not th:
         th = [r for r in rs if r["knob"] == "config" and np.isfinite(r["force_rms"])]
-    panel(axes[0], th, "s_per_step", "force_rms", "wall time per step [s]",
+    panel(axes[0], th, "grav_s_per_step", "force_rms", "gravity wall time per step [s]",
           "rms relative force error |a_tree - a_direct| / |a_direct|")
     ok = [r for r in rs if r["status"] == "ok" and r["knob"] != "reference"]
-    panel(axes[1], ok, "wall_s", "e_vs_ref", f"wall time to reach T = {rs[0]['t_end']:.4g} {time_unit} [s]",
+    panel(axes[1], ok, f"{cost}_s", "e_vs_ref",
+          f"{'wall-clock' if cost == 'wall' else 'CPU'} time to reach T = {rs[0]['t_end']:.4g} {time_unit} [s]",
           "relative energy error vs reference |E - E_ref| / |E_ref| at T")
     if title:
         fig.suptitle(title)
@@ -365,6 +374,7 @@ def tradeoff_cmd(config: str = typer.Argument(..., help="scenario YAML file, e.g
                  max_steps: int = typer.Option(20000, "--max-steps", help="bound on the steps of any one setting"),
                  out: Optional[str] = typer.Option(None, "--out", help="cost-vs-error PNG to write"),
                  csv_path: Optional[str] = typer.Option(None, "--csv", help="CSV table to write"),
+                 cost: str = typer.Option("wall", "--cost", help="figure's cost axis: wall | cpu (process CPU seconds, robust on a loaded host)"),
                  markdown: bool = typer.Option(False, "--markdown", help="print the table as Markdown")):
     """Speed-accuracy table: cost, force error and conservation errors against a reference run."""
     from sphsim.config import ConfigError
@@ -381,6 +391,8 @@ def tradeoff_cmd(config: str = typer.Argument(..., help="scenario YAML file, e.g
         fail("--t-end must be a finite time > 0")
     if n is not None and n < 1:
         fail("--n must be >= 1")
+    if cost not in ("wall", "cpu"):
+        fail(f"--cost must be wall or cpu (got '{cost}')")
     if samples < 1 or max_steps < 1:
         fail("--samples and --max-steps must be >= 1")
     try:
@@ -410,5 +422,5 @@ def tradeoff_cmd(config: str = typer.Argument(..., help="scenario YAML file, e.g
         cfg = load_config(config, list(set_ or []))
         tu = "code time units" if cfg["units"] == "code" else cfg["units"]["time"]
         plot_tradeoff(rs, out, title=f"{os.path.basename(config)}: N = {n or cfg['initial_conditions'].get('n_particles')}",
-                      time_unit=tu)
+                      time_unit=tu, cost=cost)
         typer.echo(f"figure: {out}")

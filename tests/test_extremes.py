@@ -1,0 +1,296 @@
+"""Numerical stability at the extremes users push the code to, and 'model only what a scene needs'.
+
+Every extreme run goes through the CLI (`python -m sphsim.cli run CFG --out DIR --quiet
+--max-steps N`) with a tiny N and a step bound, and must end either with exit 0 and finite
+output (diagnostics and the last snapshot) or with exit 3, a checkpoint, and a message that
+names the step, the time and the particle (INTERFACE.md) -- never a hang, a traceback or
+silent garbage.
+"""
+import csv
+import glob
+import math
+import os
+import re
+
+import numpy as np
+import pytest
+
+from conftest import run_cli, write_yaml
+
+# GNU OpenMP threads spin at every barrier; on an oversubscribed host that makes every
+# parallel Numba region cost a scheduler slice (measured ~30 ms). Passive waiting keeps
+# these tiny runs at seconds; it changes no result.
+ENV = {"OMP_WAIT_POLICY": "passive"}
+
+U_VIR = 0.3  # uniform sphere M = R = G = 1: E_grav = -3/5, virial E_therm = |E_grav| / 2 -> u = 0.3
+
+
+def run_case(tmp_path, text, max_steps, *sets, quiet=True, name="case"):
+    cfg = write_yaml(tmp_path / f"{name}.yaml", text)
+    out = str(tmp_path / name)
+    args = ["run", cfg, "--out", out, "--max-steps", str(max_steps)]
+    for s in sets:
+        args += ["--set", s]
+    if quiet:
+        args.append("--quiet")
+    r = run_cli(*args, env=ENV, timeout=900)
+    return r, out
+
+
+def read_diag(out):
+    with open(os.path.join(out, "diagnostics.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+def last_snapshot(out):
+    from sphsim.io.snapshot import read_snapshot
+    snaps = sorted(glob.glob(os.path.join(out, "snapshots", "snapshot_*.hdf5")))
+    assert snaps, "no snapshot written"
+    return read_snapshot(snaps[-1], validate=False)
+
+
+def check_outcome(r, out, allow_3=True):
+    """exit 0 with finite output, or exit 3 with the documented message; returns the exit code."""
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert r.returncode in ((0, 3) if allow_3 else (0,)), (r.returncode, r.stdout[-2000:], r.stderr[-3000:])
+    assert glob.glob(os.path.join(out, "checkpoints", "checkpoint_*.hdf5")), "no checkpoint at exit"
+    rows = read_diag(out)
+    assert rows
+    if r.returncode == 0:
+        for row in rows:
+            for k in ("time", "dt", "mass", "e_kin", "e_therm", "e_pot", "e_tot", "px", "py", "pz", "lx", "ly", "lz"):
+                assert math.isfinite(float(row[k])), (k, row)
+        s = last_snapshot(out)
+        for a in (s.gas.pos, s.gas.vel, s.gas.mass, s.gas.u, s.gas.h, s.gas.rho):
+            assert np.all(np.isfinite(a))
+        if s.sinks.n:
+            assert np.all(np.isfinite(s.sinks.pos)) and np.all(np.isfinite(s.sinks.mass))
+    else:
+        msg = r.stderr
+        assert "unphysical" in msg
+        assert re.search(r"step \d+", msg), msg
+        assert re.search(r"t = [-+0-9.eE]+", msg), msg
+        assert re.search(r"particle id \d+", msg), msg
+    return r.returncode
+
+
+def sphere(n, u, extra=""):
+    return f"""
+scenario: uniform_sphere
+units: code
+initial_conditions: {{n_particles: {n}, internal_energy: {u}, placement: random, seed: 2}}
+physics:
+  gravity: {{theta: 0.7, softening: 0.01}}
+  hydro: {{n_neighbours: 40}}
+  eos: {{type: adiabatic, gamma: 1.6667}}
+{extra}
+time: {{t_end: 1.5}}
+output: {{snapshot_dt: 0.25}}
+"""
+
+
+# ----------------------------------------------------------------------------- cold collapse
+@pytest.mark.parametrize("sinks", [False, True], ids=["no_sinks", "sinks"])
+def test_cold_collapse(tmp_path, sinks):
+    """u = 1e-6 of virial: free fall through t_ff = 1.11 into a near-singular centre."""
+    extra = ("  sinks: {enabled: true, density_threshold: 5.0, accretion_radius: 0.1, check_bound: false}"
+             if sinks else "")
+    r, out = run_case(tmp_path, sphere(300, 1e-6 * U_VIR, extra), 400)
+    code = check_outcome(r, out)
+    rows = read_diag(out)
+    # it got deep into the collapse: the density grew by > 30 over the initial 0.24
+    assert max(float(x["rho_max"]) for x in rows) > 30 * 0.24 or float(rows[-1]["time"]) > 1.0
+    if code == 0:
+        m0, m1 = float(rows[0]["mass"]), float(rows[-1]["mass"])
+        assert m1 == pytest.approx(m0, rel=1e-12)  # accretion conserves gas + sink mass
+        if sinks:
+            assert int(rows[-1]["n_sink"]) >= 1
+
+
+# ----------------------------------------------------------------------------- hot explosion
+def test_hot_explosion_escapes_1e6_radii(tmp_path):
+    """u = 1e3 x virial: the gas flies apart; the tree must cope with a 1e6-times larger box."""
+    txt = sphere(200, 1e3 * U_VIR).replace("t_end: 1.5", "t_end: 2.0e5").replace("snapshot_dt: 0.25", "snapshot_dt: 2.0e4")
+    r, out = run_case(tmp_path, txt, 3000)
+    code = check_outcome(r, out, allow_3=False)
+    assert code == 0
+    s = last_snapshot(out)
+    assert s.time == pytest.approx(2.0e5)
+    rmax = np.max(np.linalg.norm(s.gas.pos, axis=1))
+    assert rmax > 1e6, rmax
+    rows = read_diag(out)
+    # gravity is negligible against u = 300: energy is conserved by the hydro to a few 1e-3
+    assert float(rows[-1]["energy_error"]) < 1e-2
+
+
+# ----------------------------------------------------------------------------- gamma
+@pytest.mark.parametrize("gamma", [1.0001, 3.0])
+def test_gamma_extremes(tmp_path, gamma):
+    txt = sphere(300, U_VIR, "").replace("gamma: 1.6667", f"gamma: {gamma}")
+    r, out = run_case(tmp_path, txt, 40)
+    code = check_outcome(r, out)
+    if code == 0:
+        rows = read_diag(out)
+        assert len(rows) == 41
+        # N = 300 random particles with viscosity at courant 0.3: a few 1e-2 (not gamma-specific;
+        # the same set-up at gamma 5/3 gives 3.7e-2, at courant 0.1 4e-4); garbage would be O(1)
+        assert float(rows[-1]["energy_error"]) < 0.1
+
+
+# ----------------------------------------------------------------------------- tiny N
+@pytest.mark.parametrize("n", [1, 2, 20], ids=["n1", "n2", "n20_lt_nngb"])
+def test_few_particles(tmp_path, n):
+    r, out = run_case(tmp_path, sphere(n, U_VIR), 20)
+    code = check_outcome(r, out, allow_3=False)
+    assert code == 0
+    rows = read_diag(out)
+    assert int(rows[-1]["n_gas"]) == n
+    s = last_snapshot(out)
+    assert np.all(s.gas.rho > 0) and np.all(s.gas.h > 0)
+    if n == 1:  # a lone particle feels nothing and stays put
+        assert np.allclose(s.gas.vel, 0.0) and np.allclose(s.gas.pos, 0.0, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- scenario: file
+def _file_ic(tmp_path, pos, mass, u, h):
+    from sphsim.io.snapshot import write_snapshot
+    from sphsim.state import ParticleState
+    from sphsim.units import make_units
+    n = pos.shape[0]
+    gas = ParticleState.from_arrays(pos, np.zeros((n, 3)), mass, u=u, h=h)
+    path = str(tmp_path / "ic.hdf5")
+    write_snapshot(path, 0.0, gas, None, make_units("code"), 3, "file", "cubic_spline", "")
+    return path
+
+
+def _file_cfg(path):
+    return f"""
+scenario: file
+units: code
+initial_conditions: {{path: {path}}}
+physics:
+  gravity: {{theta: 0.7, softening: 0.02}}
+  hydro: {{n_neighbours: 40}}
+  eos: {{type: adiabatic, gamma: 1.6667}}
+time: {{t_end: 0.5}}
+output: {{snapshot_dt: 0.1}}
+"""
+
+
+def test_exact_duplicate_particles(tmp_path):
+    rng = np.random.default_rng(5)
+    p = rng.uniform(-1, 1, (150, 3))
+    p = p[np.linalg.norm(p, axis=1) < 1][:100]
+    pos = np.repeat(p, 2, axis=0)  # every position twice, bit-identical
+    n = pos.shape[0]
+    path = _file_ic(tmp_path, pos, np.full(n, 1.0 / n), np.full(n, U_VIR), np.full(n, 0.5))
+    r, out = run_case(tmp_path, _file_cfg(path), 30)
+    code = check_outcome(r, out)
+    if code == 0:
+        rows = read_diag(out)
+        assert float(rows[-1]["energy_error"]) < 1e-2
+
+
+def test_mass_ratio_1e6(tmp_path):
+    rng = np.random.default_rng(6)
+    p = rng.uniform(-1, 1, (600, 3))
+    pos = p[np.linalg.norm(p, axis=1) < 1][:300]
+    n = pos.shape[0]
+    m = np.where(np.arange(n) % 2 == 0, 1.0, 1e-6)
+    m /= m.sum()
+    path = _file_ic(tmp_path, pos, m, np.full(n, U_VIR), np.full(n, 0.5))
+    r, out = run_case(tmp_path, _file_cfg(path), 30)
+    code = check_outcome(r, out)
+    if code == 0:
+        rows = read_diag(out)
+        assert float(rows[-1]["mass"]) == pytest.approx(1.0, rel=1e-12)
+        assert float(rows[-1]["energy_error"]) < 1e-2
+
+
+# ----------------------------------------------------------------------------- long t_end
+def test_t_end_1e6_dynamical_times_bounded_by_max_steps(tmp_path):
+    """t_end = 1e6 t_dyn (t_dyn ~ 1 here) ends at --max-steps with exit 0; prints active modules."""
+    txt = sphere(200, U_VIR).replace("t_end: 1.5", "t_end: 1.0e6")
+    r, out = run_case(tmp_path, txt, 25, quiet=False)
+    check_outcome(r, out, allow_3=False)
+    rows = read_diag(out)
+    assert int(rows[-1]["step"]) == 25
+    assert float(rows[-1]["time"]) < 1e6
+    assert "active modules: gravity (tree" in r.stdout and "hydro (" in r.stdout
+    assert "max-steps 25" in r.stdout
+
+
+# ----------------------------------------------------------------------------- N-body Plummer
+def _plummer_energy(tmp_path, n, t_end, theta=0.5):
+    from sphsim.config import load_config
+    from sphsim.simulation import Simulation
+    cfg = load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "plummer.yaml"), [
+        f"initial_conditions.n_particles={n}", f"physics.gravity.theta={theta}", "physics.gravity.softening=0.05",
+        f"time.t_end={t_end}", f"output.snapshot_dt={t_end}", "integrator.dt_max=0.02",
+        "integrator.eta_accel=0.02", "output.checkpoint_wall_s=1e9"])
+    assert not cfg["physics"]["hydro"]["enabled"]
+    sim = Simulation(cfg, str(tmp_path / "plummer"), progress=False, log_stdout=False)
+    res = sim.run()
+    assert res.exit_code == 0, res.message
+    rows = read_diag(str(tmp_path / "plummer"))
+    assert float(rows[-1]["time"]) == pytest.approx(t_end)
+    assert sim.forces.calls["density"] == 0 and sim.forces.calls["hydro"] == 0
+    return max(float(x["energy_error"]) for x in rows)
+
+
+T_CROSS = 16.0 / (3.0 * math.pi) / math.sqrt(1.0 / (2.0 * 16.0 / (3.0 * math.pi)))
+# crossing time R_v / sigma, R_v = 16 a / (3 pi) the virial radius, sigma^2 = G M / (2 R_v)
+
+
+@pytest.mark.slow
+def test_plummer_nbody_energy_10_crossing_times(tmp_path):
+    assert _plummer_energy(tmp_path, 1000, 10 * T_CROSS) < 1e-3
+
+
+def test_plummer_nbody_energy_short(tmp_path):
+    assert _plummer_energy(tmp_path, 400, 1.5 * T_CROSS) < 1e-3
+
+
+# ----------------------------------------------------------------------------- only what is enabled
+def _boom(*a, **k):
+    raise AssertionError("called although the config disables it")
+
+
+def _sim(tmp_path, cfg_text, name, sets=()):
+    from sphsim.config import load_config
+    from sphsim.simulation import Simulation
+    cfg = load_config(write_yaml(tmp_path / f"{name}.yaml", cfg_text), ["output.checkpoint_wall_s=1e9", *sets])
+    return Simulation(cfg, str(tmp_path / name), max_steps=5, progress=False, log_stdout=False)
+
+
+def test_gravity_solver_not_called_when_gravity_off(tmp_path, monkeypatch):
+    from sphsim.physics import gravity
+    for fn in ("gravity_tree", "gravity_direct", "gravity_tree_at", "gravity_direct_at", "gravity"):
+        monkeypatch.setattr(gravity, fn, _boom)
+    for method in ("tree", "direct"):
+        sim = _sim(tmp_path, sphere(200, U_VIR), f"nograv_{method}",
+                   ["physics.gravity.enabled=false", f"physics.gravity.method={method}"])
+        res = sim.run()
+        assert res.exit_code == 0 and res.steps == 5, res.message
+        assert sim.forces.calls["gravity"] == 0 and sim.forces.calls["density"] == 6
+        assert "gravity" not in " ".join(sim.forces.active_modules())
+        # with gravity off the gas expands under pressure alone: the potential energy is zero
+        assert read_diag(sim.outdir)[-1]["e_pot"] in ("0.0", "0")
+
+
+def test_density_and_hydro_not_called_when_hydro_off(tmp_path, monkeypatch):
+    from sphsim.physics import density, hydro, tree
+    monkeypatch.setattr(density, "compute_density", _boom)
+    monkeypatch.setattr(hydro, "hydro_forces", _boom)
+    sim = _sim(tmp_path, sphere(200, U_VIR), "nohydro", ["physics.hydro.enabled=false"])
+    res = sim.run()
+    assert res.exit_code == 0 and res.steps == 5, res.message
+    assert sim.forces.calls["density"] == 0 and sim.forces.calls["hydro"] == 0
+    assert sim.forces.calls["gravity"] == 6
+    # direct-summation gravity without hydro needs no tree at all
+    monkeypatch.setattr(tree, "build_tree", _boom)
+    sim = _sim(tmp_path, sphere(200, U_VIR), "nohydro_direct",
+               ["physics.hydro.enabled=false", "physics.gravity.method=direct"])
+    res = sim.run()
+    assert res.exit_code == 0 and res.steps == 5, res.message
+    assert sim.forces.calls["tree"] == 0
