@@ -294,3 +294,16 @@ def test_density_and_hydro_not_called_when_hydro_off(tmp_path, monkeypatch):
     res = sim.run()
     assert res.exit_code == 0 and res.steps == 5, res.message
     assert sim.forces.calls["tree"] == 0
+
+
+def test_dt_min_guard_stops_with_exit_3(tmp_path):
+    """A step below integrator.dt_min (the collapsing centre) stops the run: exit 3, a
+    checkpoint, and a message naming step, time, particle, the quantity and a fix."""
+    r, out = run_case(tmp_path, sphere(300, 1e-6 * U_VIR), 400, "integrator.dt_min=0.01")
+    assert check_outcome(r, out) == 3
+    assert "integrator.dt_min" in r.stderr and "time step" in r.stderr
+    assert "sinks" in r.stderr or "softening" in r.stderr  # a suggested fix
+    rows = read_diag(out)
+    assert 0 < float(rows[-1]["time"]) < 1.5
+    ck = sorted(glob.glob(os.path.join(out, "checkpoints", "checkpoint_*.hdf5")))
+    assert ck and ck[-1].endswith(f"{int(rows[-1]['step']):010d}.hdf5")
