@@ -5,8 +5,9 @@ For a config, one knob is varied at a time from the config's own values (``--the
 span of simulated time, and is compared with a reference run (theta 0.3, courant 0.1, the
 config's other values).  Per setting it reports
 
-* cost: wall seconds per step (all phases, and the gravity phase alone), and wall and
-  process-CPU seconds to reach the end time T;
+* cost: wall and process-CPU seconds per step (all phases; ``grav_s_per_step`` the gravity
+  phase's wall time), wall and CPU seconds to reach the end time T, and ``grav_cpu_s`` the
+  CPU seconds of one tree-gravity evaluation on the initial state (best of 3);
 * ``force_rms`` / ``force_p99``: the rms and 99th percentile of
   ``|a_tree - a_direct| / |a_direct|`` over a sample of targets, for the self-gravity at the
   first step (the initial state, softening as the run uses it), direct summation exact;
@@ -37,7 +38,7 @@ REF_THETA = 0.3
 REF_COURANT = 0.1
 
 COLUMNS = ["knob", "value", "theta", "courant", "n_neighbours", "status", "steps", "t_end", "s_per_step",
-           "grav_s_per_step", "cpu_s_per_step", "wall_s", "cpu_s", "force_rms", "force_p99", "e_drift", "e_vs_ref", "p_vs_ref", "l_vs_ref"]
+           "grav_s_per_step", "cpu_s_per_step", "grav_cpu_s", "wall_s", "cpu_s", "force_rms", "force_p99", "e_drift", "e_vs_ref", "p_vs_ref", "l_vs_ref"]
 
 
 @dataclass
@@ -79,22 +80,28 @@ def _close(sim) -> None:
         sim._logf.close()
 
 
-def force_error(sim, theta: float, n_sample: int = 2000, seed: int = 0) -> tuple[float, float]:
+def force_error(sim, theta: float, n_sample: int = 2000, seed: int = 0) -> tuple[float, float, float]:
     """rms and p99 of |a_tree - a_direct| / |a_direct| for self-gravity on sim's current state.
 
     Uses the run's own softening (``ForceCalculator.softening``: adaptive softening included),
     multipole order and leaf size; targets are a random sample of ``n_sample`` particles.
-    Returns (nan, nan) when gravity is off or fewer than 2 particles."""
+    Also returns the process-CPU seconds of one tree-gravity evaluation (tree build
+    included; best of 3), a cost measure that a loaded host does not inflate.
+    Returns (nan, nan, nan) when gravity is off or fewer than 2 particles."""
     from sphsim.physics import gravity as Gm
     from sphsim.physics.tree import build_tree
     f = sim.forces
     g = sim.gas
     if not f.gravity or g.n < 2:
-        return float("nan"), float("nan")
+        return float("nan"), float("nan"), float("nan")
     eps = f.softening(g)
     gc = f.gcfg
-    tree = build_tree(g.pos, g.mass, sim.ndim, leaf_size=int(gc["leaf_size"]))
-    a_t, _ = Gm.gravity_tree(tree, g.pos, g.mass, eps, sim.G, float(theta), multipole=int(gc["multipole"]))
+    cpu = []
+    for _ in range(3):
+        c0 = time.process_time()
+        tree = build_tree(g.pos, g.mass, sim.ndim, leaf_size=int(gc["leaf_size"]))
+        a_t, _ = Gm.gravity_tree(tree, g.pos, g.mass, eps, sim.G, float(theta), multipole=int(gc["multipole"]))
+        cpu.append(time.process_time() - c0)
     rng = np.random.default_rng(seed)
     idx = np.sort(rng.choice(g.n, size=min(n_sample, g.n), replace=False))
     mask = np.zeros(g.n, dtype=bool)
@@ -104,9 +111,9 @@ def force_error(sim, theta: float, n_sample: int = 2000, seed: int = 0) -> tuple
     den = np.linalg.norm(a_d[idx], axis=1)
     ok = den > 0
     if not ok.any():
-        return float("nan"), float("nan")
+        return float("nan"), float("nan"), min(cpu)
     rel = num[ok] / den[ok]
-    return float(np.sqrt(np.mean(rel ** 2))), float(np.percentile(rel, 99))
+    return float(np.sqrt(np.mean(rel ** 2))), float(np.percentile(rel, 99)), min(cpu)
 
 
 def _state_summary(sim) -> dict:
@@ -135,7 +142,7 @@ def run_setting(cfg: dict, steps: Optional[int], t_end: Optional[float], max_ste
             sim.compute_forces()
             sim.check_physical()
             sim.diagnostics_row(0.0)  # sets E0
-            frms, fp99 = force_error(sim, float(cfg["physics"]["gravity"]["theta"]), n_sample)
+            frms, fp99, gcpu = force_error(sim, float(cfg["physics"]["gravity"]["theta"]), n_sample)
             n0 = sim.step
             sim.forces.stats.seconds.clear()
             w0, c0 = time.perf_counter(), time.process_time()
@@ -166,7 +173,7 @@ def run_setting(cfg: dict, steps: Optional[int], t_end: Optional[float], max_ste
             gsec = sim.forces.stats.seconds.get("gravity", 0.0)
             return dict(status=status, steps=nst, t_end=float(sim.t), wall_s=wall, cpu_s=cpu,
                         s_per_step=wall / max(nst, 1), grav_s_per_step=gsec / max(nst, 1),
-                        cpu_s_per_step=cpu / max(nst, 1), force_rms=frms, force_p99=fp99, **summ)
+                        cpu_s_per_step=cpu / max(nst, 1), grav_cpu_s=gcpu, force_rms=frms, force_p99=fp99, **summ)
         finally:
             _close(sim)
 
@@ -207,7 +214,7 @@ def tradeoff(config: str, thetas=(0.3, 0.5, 0.7, 1.0, 1.8), courants=(0.1, 0.2, 
         return load_config(config, base + ov)
 
     # warm-up: pays JIT compilation / cache loading before any timing
-    run_setting(cfg0, 1, None, 1, n_sample=min(n_sample, 64))
+    run_setting(cfg0, 1, None, 1, n_sample=min(n_sample, 64))  # noqa: warm-up
     T = t_end
     if T is None:
         first = settings[0]
@@ -248,6 +255,7 @@ def rows(settings: list[Setting]) -> list[dict]:
         out.append(dict(knob=s.knob, value=s.value, theta=s.theta, courant=s.courant, n_neighbours=s.n_neighbours,
                         status=r["status"], steps=r["steps"], t_end=r["t_end"], s_per_step=r["s_per_step"],
                         grav_s_per_step=r["grav_s_per_step"], cpu_s_per_step=r["cpu_s_per_step"],
+                        grav_cpu_s=r["grav_cpu_s"],
                         wall_s=r["wall_s"], cpu_s=r["cpu_s"], force_rms=r["force_rms"], force_p99=r["force_p99"],
                         e_drift=r["e_drift"], e_vs_ref=r["e_vs_ref"], p_vs_ref=r["p_vs_ref"],
                         l_vs_ref=r["l_vs_ref"]))
@@ -265,8 +273,8 @@ def _fmt(v) -> str:
 
 
 def format_table(rs: list[dict], markdown: bool = False) -> str:
-    cols = ["knob", "theta", "courant", "n_neighbours", "steps", "s_per_step", "grav_s_per_step", "wall_s",
-            "cpu_s", "force_rms",
+    cols = ["knob", "theta", "courant", "n_neighbours", "steps", "s_per_step", "cpu_s_per_step", "grav_cpu_s",
+            "wall_s", "cpu_s", "force_rms",
             "force_p99", "e_drift", "e_vs_ref", "p_vs_ref", "l_vs_ref", "status"]
     cells = [[_fmt(r[c]) if c != "status" else (r[c] if r[c] in ("ok",) else r[c][:30]) for c in cols] for r in rs]
     if markdown:
@@ -339,7 +347,10 @@ def plot_tradeoff(rs: list[dict], path: str, title: str = "", time_unit: str = "
     th = [r for r in rs if r["knob"] == "theta" and np.isfinite(r["force_rms"])]
     if not th:
         th = [r for r in rs if r["knob"] == "config" and np.isfinite(r["force_rms"])]
-    panel(axes[0], th, "grav_s_per_step", "force_rms", "gravity wall time per step [s]",
+    gx = "grav_cpu_s" if cost == "cpu" else "grav_s_per_step"
+    panel(axes[0], th, gx, "force_rms",
+          "CPU time of one tree-gravity evaluation (build + walk) [s]" if cost == "cpu"
+          else "gravity wall time per step [s]",
           "rms relative force error |a_tree - a_direct| / |a_direct|")
     ok = [r for r in rs if r["status"] == "ok" and r["knob"] != "reference"]
     panel(axes[1], ok, f"{cost}_s", "e_vs_ref",
@@ -424,3 +435,22 @@ def tradeoff_cmd(config: str = typer.Argument(..., help="scenario YAML file, e.g
         plot_tradeoff(rs, out, title=f"{os.path.basename(config)}: N = {n or cfg['initial_conditions'].get('n_particles')}",
                       time_unit=tu, cost=cost)
         typer.echo(f"figure: {out}")
+
+
+def read_csv(path: str) -> list[dict]:
+    """Rows of a ``--csv`` table back as dicts (numbers as floats), e.g. to re-plot it."""
+    out = []
+    with open(path) as f:
+        for r in csv.DictReader(f):
+            d = {}
+            for k, v in r.items():
+                if k in ("knob", "status"):
+                    d[k] = v
+                else:
+                    try:
+                        d[k] = float(v) if v not in ("", None) else float("nan")
+                    except ValueError:
+                        d[k] = v
+            d["steps"] = int(d["steps"]) if isinstance(d.get("steps"), float) else d.get("steps")
+            out.append(d)
+    return out
