@@ -165,3 +165,32 @@ def test_periodic_box_too_small_for_h_is_value_error():
     pos = pos[pos[:, 2] < 0.2]
     with pytest.raises(ValueError, match="half the periodic"):
         run(pos, np.full(len(pos), 1e-3), 3, 0, 58, [1.0, 1.0, 0.2])
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_active_mask_bitwise_identical(adaptive):
+    """Active particles: identical h, rho, omega, nneigh to the all-active call (also those
+    whose root needs a re-gather); inactive entries are the inputs (h, rho, omega keywords)."""
+    rng = np.random.default_rng(7)
+    n = 2000
+    pos = np.zeros((n, 3))
+    pos[:, :3] = rng.uniform(0, 1, (n, 3)) ** 2          # clustered: many re-gathers
+    mass = rng.uniform(0.5, 1.5, n) / n
+    box = np.zeros(3)
+    tree = build_tree(pos, mass, 3)
+    h0 = np.where(rng.uniform(size=n) < 0.5, 0.0, 0.03)  # some bad guesses, some small
+    full = compute_density(tree, pos, mass, h0, 3, 0, 58, box, adaptive=adaptive)
+    act = rng.uniform(size=n) < 0.25
+    rho_old = np.full(n, -1.0)
+    om_old = np.full(n, -2.0)
+    part = compute_density(tree, pos, mass, h0, 3, 0, 58, box, adaptive=adaptive, active=act,
+                           rho=rho_old, omega=om_old)
+    for f, p in zip(full, part):
+        assert np.array_equal(f[act], p[act])
+    assert np.array_equal(part[0][~act], h0[~act])
+    assert np.all(part[1][~act] == -1.0) and np.all(part[2][~act] == -2.0)
+    assert np.all(part[3][~act] == 0)
+    d = compute_density(tree, pos, mass, h0, 3, 0, 58, box, active=act)
+    assert np.all(d[1][~act] == 0.0) and np.all(d[2][~act] == 1.0)
+    with pytest.raises(ValueError, match="active"):
+        compute_density(tree, pos, mass, h0, 3, 0, 58, box, active=act[:10])

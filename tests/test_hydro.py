@@ -249,3 +249,29 @@ def test_bitwise_independent_of_thread_count():
         assert r.returncode == 0, r.stderr
         outs.append(r.stdout.strip().splitlines()[-1])
     assert outs[0] == outs[1]
+
+
+@pytest.mark.parametrize("ndim,box,nn", [(3, [1, 1, 1], 58), (2, [0, 0, 0], 20)])
+@pytest.mark.parametrize("balsara", [True, False])
+def test_active_mask_bitwise_identical(ndim, box, nn, balsara):
+    """Individual time steps: active particles' forces equal the all-active call bit for bit;
+    every inactive entry is 0."""
+    box = np.array(box, float)
+    pos, vel, mass, u = random_gas(1200 if ndim == 3 else 700, ndim, box, 5)
+    tree, h, rho, om, P, cs = setup(pos, mass, ndim, box, nn, u=u)
+    alpha = np.random.default_rng(3).uniform(0.1, 1.0, len(mass))
+    kw = dict(visc_form=0, beta=2.0, balsara=balsara, conductivity=1.0, u=u)
+    full = hydro_forces(tree, pos, vel, mass, h, rho, P, cs, om, alpha, ndim, 0, box, **kw)
+    act = np.random.default_rng(4).uniform(size=len(mass)) < 0.2
+    part = hydro_forces(tree, pos, vel, mass, h, rho, P, cs, om, alpha, ndim, 0, box,
+                        active=act, **kw)
+    for f, p in zip(full, part):
+        assert np.array_equal(f[act], p[act])
+        assert np.all(p[~act] == 0.0)
+    assert np.any(full[0][act] != 0.0)
+    none = hydro_forces(tree, pos, vel, mass, h, rho, P, cs, om, alpha, ndim, 0, box,
+                        active=np.zeros(len(mass), bool), **kw)
+    assert all(np.all(a == 0.0) for a in none)
+    with pytest.raises(ValueError, match="active"):
+        hydro_forces(tree, pos, vel, mass, h, rho, P, cs, om, alpha, ndim, 0, box,
+                     active=np.flatnonzero(act), **kw)

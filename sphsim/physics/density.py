@@ -182,12 +182,21 @@ def initial_guess(pos, mass, ndim, box, eta):
 
 
 def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=True,
-                    tol=1e-4, max_iter=50, h_max=None, search_factor=1.2, gather=None):
+                    tol=1e-4, max_iter=50, h_max=None, search_factor=1.2, gather=None,
+                    active=None, rho=None, omega=None):
     """Solve H_i and the kernel-sum density (see module docstring).
 
     Returns ``(h_new, rho, omega, nneigh)``.  ``h`` is the initial guess (entries <= 0 get one
     from the global mean spacing).  ``gather`` (testing hook) replaces
     ``tree.neighbours_gather(tree, pos, query_pos, radius, box)``.
+
+    ``active`` (boolean mask of length N, individual time steps): only active particles are
+    solved; their neighbour sums still run over all particles (current positions, masses), so
+    their h, rho, omega, nneigh are bitwise identical to the all-active call and the cost
+    scales with the number of active particles.  Inactive entries are returned as given:
+    h = the input ``h`` (unchanged, even if <= 0), rho = the ``rho`` keyword (0 if None),
+    omega = the ``omega`` keyword (1 if None), nneigh = 0.  The ``rho``/``omega`` keywords
+    are used only for those inactive entries.
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     mass = np.ascontiguousarray(mass, dtype=np.float64)
@@ -204,10 +213,21 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
             f"the self contribution alone exceeds the target density; use more than "
             f"{math.ceil(min_neighbours(ndim, kid))} (or smoothing: fixed)")
     H = np.array(np.broadcast_to(np.asarray(h, dtype=np.float64), (n,)), dtype=np.float64)
-    rho = np.zeros(n)
-    omega = np.ones(n)
+    rho = (np.zeros(n) if rho is None
+           else np.array(np.broadcast_to(np.asarray(rho, dtype=np.float64), (n,)), dtype=np.float64))
+    omega = (np.ones(n) if omega is None
+             else np.array(np.broadcast_to(np.asarray(omega, dtype=np.float64), (n,)), dtype=np.float64))
     nneigh = np.zeros(n, dtype=np.int64)
-    if n == 0:
+    if active is not None:
+        am = np.asarray(active)
+        if am.dtype != np.bool_ or am.shape != (n,):
+            raise ValueError(f"active: expected a boolean mask of length {n}, got dtype {am.dtype} "
+                             f"and shape {am.shape}")
+        active_idx = np.flatnonzero(am).astype(np.int64)
+        H_in = H.copy()
+    else:
+        active_idx = np.arange(n, dtype=np.int64)
+    if n == 0 or active_idx.shape[0] == 0:
         return H, rho, omega, nneigh
     if gather is None:
         from .tree import neighbours_gather as _ng
@@ -227,7 +247,7 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
     np.minimum(H, hmax, out=H)
     if not adaptive:
         hmax = np.inf
-    active = np.arange(n, dtype=np.int64)
+    active = active_idx
     sf = float(search_factor) if adaptive else 1.0
     for _round in range(max(int(max_iter), 1)):
         rs = np.minimum(H[active] * sf, hmax) if adaptive else H[active].copy()
@@ -246,4 +266,8 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
         active = active[status == ST_MORE]
         if active.shape[0] == 0:
             break
+    if active_idx.shape[0] < n:
+        keep = np.ones(n, dtype=np.bool_)
+        keep[active_idx] = False
+        H[keep] = H_in[keep]
     return H, rho, omega, nneigh

@@ -51,13 +51,16 @@ from numba import njit, prange
 
 from .density import _box3, min_image
 from .kernels import kernel_dshape, kernel_norm
+from .tree import _sym_walk
 
 
 @njit(parallel=True, cache=True)
-def _divcurl(pos, vel, mass, invh, fac, rho, omega, cs, offs, nbr, ndim, kid, box,
+def _divcurl(targets, pos, vel, mass, invh, fac, rho, omega, cs, offs, nbr, ndim, kid, box,
              divv, curlv, fbal):
-    n = pos.shape[0]
-    for i in prange(n):
+    """div v, |curl v| and the Balsara factor for particles ``targets``; row ``a`` of the CSR
+    neighbour list (offs, nbr) belongs to particle targets[a]."""
+    for a in prange(targets.shape[0]):
+        i = targets[a]
         xi = pos[i, 0]
         yi = pos[i, 1]
         zi = pos[i, 2]
@@ -70,7 +73,7 @@ def _divcurl(pos, vel, mass, invh, fac, rho, omega, cs, offs, nbr, ndim, kid, bo
         cx = 0.0
         cy = 0.0
         cz = 0.0
-        for k in range(offs[i], offs[i + 1]):
+        for k in range(offs[a], offs[a + 1]):
             j = nbr[k]
             if j == i:
                 continue
@@ -97,10 +100,12 @@ def _divcurl(pos, vel, mass, invh, fac, rho, omega, cs, offs, nbr, ndim, kid, bo
 
 
 @njit(parallel=True, cache=True)
-def _forces(pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u, offs, nbr,
-            ndim, kid, box, visc_form, beta, cond, acc, dudt, vsig):
-    n = pos.shape[0]
-    for i in prange(n):
+def _forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u,
+            offs, nbr, ndim, kid, box, visc_form, beta, cond, acc, dudt, vsig):
+    """Accelerations, du/dt and vsig for particles ``targets`` (row ``a`` of the CSR list
+    belongs to targets[a]); every other particle enters only as a neighbour."""
+    for a in prange(targets.shape[0]):
+        i = targets[a]
         xi = pos[i, 0]
         yi = pos[i, 1]
         zi = pos[i, 2]
@@ -118,7 +123,7 @@ def _forces(pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, 
         az = 0.0
         du = 0.0
         vs = ci
-        for k in range(offs[i], offs[i + 1]):
+        for k in range(offs[a], offs[a + 1]):
             j = nbr[k]
             if j == i:
                 continue
@@ -191,14 +196,68 @@ def _arr(x, n, name):
     return np.ascontiguousarray(a)
 
 
+@njit(parallel=True, cache=True)
+def _sym_subset(slots, spos, sh, hmax, order, nxt, leaf, start, count, bmin, bmax, box):
+    """``tree.neighbours_symmetric`` restricted to the particles in sorted slots ``slots``:
+    row a lists all j (ascending, i included) with r_ij < max(H_i, H_j), i = order[slots[a]].
+    Same walk and criterion as the full query, so the rows are identical to its rows."""
+    m = slots.shape[0]
+    cnt = np.empty(m, dtype=np.int64)
+    dummy = np.empty(0, dtype=np.int64)
+    for a in prange(m):
+        k = slots[a]
+        cnt[a] = _sym_walk(spos[k, 0], spos[k, 1], spos[k, 2], sh[k], sh, hmax, spos, order,
+                           nxt, leaf, start, count, bmin, bmax, box, dummy, -1)
+    off = np.empty(m + 1, dtype=np.int64)
+    off[0] = 0
+    for a in range(m):
+        off[a + 1] = off[a] + cnt[a]
+    idx = np.empty(off[m], dtype=np.int64)
+    for a in prange(m):
+        k = slots[a]
+        _sym_walk(spos[k, 0], spos[k, 1], spos[k, 2], sh[k], sh, hmax, spos, order, nxt,
+                  leaf, start, count, bmin, bmax, box, idx, off[a])
+        idx[off[a]:off[a + 1]] = np.sort(idx[off[a]:off[a + 1]])
+    return off, idx
+
+
+def _symmetric_rows(tree, h, targets, boxa):
+    """Symmetric neighbour rows for original particle indices ``targets`` (h = support radii)."""
+    from .tree import tree_set_hmax
+    tree_set_hmax(tree, h)
+    inv = np.empty(tree.n, dtype=np.int64)
+    inv[tree.order] = np.arange(tree.n, dtype=np.int64)
+    slots = np.ascontiguousarray(inv[targets])
+    return _sym_subset(slots, tree.spos, tree.sh, tree.hmax, tree.order, tree.next, tree.leaf,
+                       tree.start, tree.count, tree.bmin, tree.bmax, boxa)
+
+
+def _active_index(active, n, name="active"):
+    if active is None:
+        return None
+    m = np.asarray(active)
+    if m.dtype != np.bool_ or m.shape != (n,):
+        raise ValueError(f"{name}: expected a boolean mask of length {n}, got dtype {m.dtype} "
+                         f"and shape {m.shape}")
+    return np.flatnonzero(m).astype(np.int64)
+
+
 def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, box,
                  visc_form=0, beta=2.0, balsara=True, conductivity=0.0, u=None,
-                 neighbours=None):
+                 neighbours=None, active=None):
     """Hydrodynamic accelerations and du/dt (see module docstring).
 
     Returns ``(acc (N,3), dudt (N,), vsig (N,), divv (N,), curlv (N,))``.
     ``neighbours`` = precomputed ``(offsets, idx)`` from ``neighbours_symmetric`` (all j, i
     included, with r_ij < max(H_i, H_j)); by default they are fetched from ``tree``.
+
+    ``active`` (boolean mask of length N, individual time steps): only the active particles'
+    outputs are computed; *every* inactive entry of all five returned arrays is 0.  Active
+    particles still see all particles as neighbours, with the current pos, vel, h, rho, P, cs,
+    omega, alpha (and the Balsara factor of their neighbours, recomputed from ``vel``), so
+    their results are bitwise identical to the all-active call; the cost scales with the
+    number of active particles and their neighbours.  With ``active``, ``neighbours`` (if
+    given) must hold one row per active particle, in ascending particle order.
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     vel = np.ascontiguousarray(vel, dtype=np.float64)
@@ -218,30 +277,55 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     if cond > 0.0 and u is None:
         raise ValueError("artificial conductivity needs the specific internal energy u")
     u = np.zeros(n) if u is None else _arr(u, n, "u")
-    if neighbours is None:
-        from .tree import neighbours_symmetric
-        offs, nbr = neighbours_symmetric(tree, pos, h, boxa)
+    act = _active_index(active, n)
+    if act is None:
+        targets = np.arange(n, dtype=np.int64)
+        if neighbours is None:
+            from .tree import neighbours_symmetric
+            offs, nbr = neighbours_symmetric(tree, pos, h, boxa)
+        else:
+            offs, nbr = neighbours
     else:
-        offs, nbr = neighbours
+        targets = act
+        if neighbours is None:
+            offs, nbr = _symmetric_rows(tree, h, targets, boxa)
+        else:
+            offs, nbr = neighbours
     offs = np.asarray(offs, dtype=np.int64)
     nbr = np.asarray(nbr, dtype=np.int64)
     invh = 1.0 / h
     fac = kernel_norm(int(ndim), int(kid)) * invh ** (int(ndim) + 1)
-    divv = np.empty(n)
-    curlv = np.empty(n)
-    fbal = np.empty(n)
-    _divcurl(pos, vel, mass, invh, fac, rho, omega, cs, offs, nbr, int(ndim), int(kid), boxa,
-             divv, curlv, fbal)
+    divv = np.zeros(n)
+    curlv = np.zeros(n)
+    fbal = np.ones(n)
+    if act is None or not balsara:
+        _divcurl(targets, pos, vel, mass, invh, fac, rho, omega, cs, offs, nbr, int(ndim),
+                 int(kid), boxa, divv, curlv, fbal)
+    else:
+        # the Balsara factor of every neighbour of an active particle enters its force
+        if tree is None:
+            raise ValueError("hydro_forces: active with balsara=True needs the tree (the "
+                             "neighbours' Balsara factors need their own neighbour lists)")
+        ring = np.unique(nbr)
+        roffs, rnbr = _symmetric_rows(tree, h, ring, boxa)
+        _divcurl(ring, pos, vel, mass, invh, fac, rho, omega, cs, roffs, rnbr, int(ndim),
+                 int(kid), boxa, divv, curlv, fbal)
     if not balsara:
         fbal[:] = 1.0
-    acc = np.empty((n, 3))
-    dudt = np.empty(n)
-    vsig = np.empty(n)
+    acc = np.zeros((n, 3))
+    dudt = np.zeros(n)
+    vsig = np.zeros(n)
     with np.errstate(divide="ignore", invalid="ignore"):
         A = P / (omega * rho * rho)
         B = 1.0 / (omega * rho)
-    _forces(pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u, offs, nbr,
-            int(ndim), int(kid), boxa, int(visc_form), float(beta), cond, acc, dudt, vsig)
+    _forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u,
+            offs, nbr, int(ndim), int(kid), boxa, int(visc_form), float(beta), cond, acc,
+            dudt, vsig)
+    if act is not None:
+        inactive = np.ones(n, dtype=np.bool_)
+        inactive[act] = False
+        divv[inactive] = 0.0
+        curlv[inactive] = 0.0
     return acc, dudt, vsig, divv, curlv
 
 
