@@ -130,8 +130,12 @@ def test_uniform_slab_column_density():
     # density-weighted projection of a constant equals it
     wavg, _ = I.project(pos[:, 0], pos[:, 1], H, m, (1.0, 3.0, 1.0, 3.0), 64, values=np.full(len(m), 7.0))
     assert np.allclose(wavg, 7.0, rtol=1e-12)
-    # same slab through the CLI path, viewed along x, in the npz
-    # (covered in test_render_writes_frames_and_data for the layout)
+    # seen edge-on (along y), the slab's column is rho0 * (its extent along y) inside it
+    from sphsim.render.camera import View
+    v = View(center=np.array([2.0, 2.0, 0.3]), width=1.0, height=0.2, e=basis("y"))
+    u_, w_, _ = v.project(pos)
+    img, _ = I.project(u_, w_, H, m, v.extent, 50)
+    assert abs(np.median(img) / (rho0 * 40 * sp) - 1) < 0.01
 
 
 def test_slice_of_uniform_box_gives_density():
@@ -354,3 +358,18 @@ def test_bad_options_exit_2(tmp_path, args, word):
                       else ["render", str(d), *args])
     assert r.exit_code == 2, r.output
     assert word in r.output and "Traceback" not in r.output
+
+
+def test_matches_sarracen_if_installed():
+    """Bench extra: same column density as sarracen (median relative difference < 2%)."""
+    sarracen = pytest.importorskip("sarracen")
+    import pandas as pd
+    pos, m, rho, H = plummer(5000)
+    img, _ = I.project(pos[:, 0], pos[:, 1], H, m, (-2, 2, -2, 2), 64)
+    sdf = sarracen.SarracenDataFrame(pd.DataFrame({"x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2], "h": H / 2,
+                                                   "rho": rho, "m": m}), params={"hfact": 1.2})
+    sdf.kernel = sarracen.kernels.CubicSplineKernel()
+    ref = sarracen.interpolate.interpolate_3d_proj(sdf, "rho", x_pixels=64, y_pixels=64, xlim=(-2, 2),
+                                                   ylim=(-2, 2), normalize=False, backend="cpu")
+    both = (img > 0) & (ref > 0)
+    assert np.median(np.abs(img[both] / ref[both] - 1)) < 0.02
