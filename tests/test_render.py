@@ -360,6 +360,7 @@ def test_bad_options_exit_2(tmp_path, args, word):
     assert word in r.output and "Traceback" not in r.output
 
 
+@pytest.mark.slow  # sarracen JIT-compiles its kernels on every run (~1.5 min)
 def test_matches_sarracen_if_installed():
     """Bench extra: same column density as sarracen (median relative difference < 2%)."""
     sarracen = pytest.importorskip("sarracen")
