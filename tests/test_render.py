@@ -14,7 +14,7 @@ from sphsim.render import interpolate as I
 from sphsim.render.camera import basis, make_camera, parse_center, parse_rotate
 from sphsim.render.commands import movie_cmd, plot_cmd, render_cmd
 from sphsim.render.frames import RenderOptions, plan_render, scale_bar, time_label
-from sphsim.render.particles import colour, disc_map
+from sphsim.render.particles import colour, disc_map, particle_map
 from sphsim.state import ParticleState, SinkState
 from sphsim.units import Units, make_units
 
@@ -239,6 +239,11 @@ def test_particles_mode_seed_colouring_and_depth_order():
     assert img[20, 20 + 12] == 0.0 and img[20, 20 + 8] > 0
     img, _, _ = disc_map([0.33], [0.0], [0.0], [1e-6], [3.0], (-1, 1, -1, 1), 40)
     assert np.count_nonzero(img) == 1
+    # 3D: solid spheres of radius H/2 cut by the plane d = 0; a sphere entirely in front is not drawn
+    img, _ = particle_map([0.0, 0.0, 0.5], [0.0, 0.0, 0.0], [0.3, 2.0, 0.0], [1.0, 1.0, 0.4], [2.0, 8.0, 4.0],
+                          (-1, 1, -1, 1), 40, ndim=3)
+    assert img[20, 20] == 2.0 and 8.0 not in img and img[20, 30] == 4.0
+    assert img[20, 11] == 0.0 and img[20, 13] == 2.0   # cut radius sqrt(0.25 - 0.09) = 0.4
 
 
 def test_particles_frame_red_to_yellow(tmp_path):

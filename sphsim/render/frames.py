@@ -29,7 +29,7 @@ import numpy as np
 from sphsim.io.snapshot import SnapshotError, read_snapshot
 from sphsim.render import interpolate as interp
 from sphsim.render.camera import Camera, View, make_camera
-from sphsim.render.particles import SEED_CMAP, disc_map, seed_colormap
+from sphsim.render.particles import SEED_CMAP, particle_map, seed_colormap
 from sphsim.units import K_BOLTZMANN, LENGTH, M_PROTON, MASS, TIME
 
 MODES = ("projection", "slice", "particles")
@@ -226,8 +226,7 @@ def compute_map(snap, view: View, opts: RenderOptions):
     kernel = snap.kernel if snap.kernel.lower() in interp.kernel_names() else "cubic_spline"
     ndim = 2 if snap.ndim == 2 else 3
     if opts.mode == "particles":
-        # 2D runs have no depth: denser discs are drawn over thinner ones instead
-        img, _, ext = disc_map(u, v, g.rho if ndim == 2 else d, g.h, g.rho, ext, opts.resolution)
+        img, ext = particle_map(u, v, d, g.h, g.rho, ext, opts.resolution, ndim)
     elif ndim == 2:  # 2D runs: the 2D kernel gives surface density directly (any mode)
         vals = None if q in ("column_density", "density") else particle_values(snap, q)
         img, ext = interp.project(u, v, g.h, g.mass, ext, opts.resolution, values=vals,

@@ -9,7 +9,12 @@ shows. The map holds that particle's density (0 where no disc falls) and is colo
 the other modes, with the ``seed`` colour map (pure red (1, 0, 0) at the lowest density to
 pure yellow (1, 1, 0) at the highest, on a log scale by default) and a black background.
 Ties in depth go to the lower particle index, so the image does not depend on threads.
-2D runs have no depth: there the denser particle is drawn on top (depth = density).
+
+2D runs (the seed's own set-up) have no depth: there the denser particle is drawn on top.
+3D runs: opaque discs would only show the cloud's outer surface, so the particles are drawn
+as the seed's solid spheres (radius h = H/2) cut by the image plane through the camera
+centre: a sphere at depth d shows as a disc of radius sqrt(h^2 - d^2), the one nearer to
+the viewer on top where cuts overlap.
 """
 from __future__ import annotations
 
@@ -80,3 +85,16 @@ def colour(values, vmin, vmax, log=True):
     from matplotlib.colors import LogNorm, Normalize
     norm = LogNorm(vmin, vmax, clip=True) if log else Normalize(vmin, vmax, clip=True)
     return seed_colormap()(norm(np.asarray(values, dtype=np.float64)))
+
+
+def particle_map(u, v, depth, H, rho, extent, resolution, ndim=3):
+    """The particles-mode map (see module docstring): ``(image, extent)``."""
+    u, v, depth, H, rho = (np.ascontiguousarray(a, dtype=np.float64) for a in (u, v, depth, H, rho))
+    if ndim == 2:
+        img, _, ext = disc_map(u, v, rho, H, rho, extent, resolution)
+        return img, ext
+    r = DISC_RADIUS_FACTOR * H
+    cut = np.abs(depth) < r
+    rc = np.sqrt(np.maximum(r[cut] ** 2 - depth[cut] ** 2, 0.0))
+    img, _, ext = disc_map(u[cut], v[cut], depth[cut], rc / DISC_RADIUS_FACTOR, rho[cut], extent, resolution)
+    return img, ext
