@@ -379,3 +379,17 @@ def test_matches_sarracen_if_installed():
                                                    ylim=(-2, 2), normalize=False, backend="cpu")
     both = (img > 0) & (ref > 0)
     assert np.median(np.abs(img[both] / ref[both] - 1)) < 0.02
+
+
+def test_colour_limits_given_and_linear(tmp_path):
+    d = make_run(tmp_path, n_snap=2, n=500)
+    plan = plan_render(str(d), None, RenderOptions(resolution=32, vmin=1e-3, vmax=2.0))
+    assert plan.limits == (1e-3, 2.0) and plan.opts.log
+    plan = plan_render(str(d), None, RenderOptions(resolution=32, vmin=0.0, vmax=2.0))
+    assert plan.limits == (0.0, 2.0) and not plan.opts.log
+    r = runner.invoke(app, ["render", str(d), "--resolution", "32", "--vmin", "0", "--vmax", "2"])
+    assert r.exit_code == 0, r.output
+    # automatic limits are the same for every frame whichever frames are rendered
+    a = plan_render(str(d), None, RenderOptions(resolution=32)).limits
+    b = plan_render(str(d), None, RenderOptions(resolution=32), only=[1]).limits
+    assert a == b and a[0] < a[1]
