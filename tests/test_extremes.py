@@ -18,9 +18,11 @@ import pytest
 from conftest import run_cli, write_yaml
 
 # GNU OpenMP threads spin at every barrier; on an oversubscribed host that makes every
-# parallel Numba region cost a scheduler slice (measured ~30 ms). Passive waiting keeps
-# these tiny runs at seconds; it changes no result.
-ENV = {"OMP_WAIT_POLICY": "passive"}
+# parallel Numba region cost a scheduler slice (measured ~30 ms vs 0.5 ms). Passive waiting
+# keeps these tiny runs at seconds and changes no result. Set before the OpenMP runtime
+# loads (test collection), for the in-process runs too; a user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+ENV = {"OMP_WAIT_POLICY": os.environ["OMP_WAIT_POLICY"]}
 
 U_VIR = 0.3  # uniform sphere M = R = G = 1: E_grav = -3/5, virial E_therm = |E_grav| / 2 -> u = 0.3
 

@@ -5,6 +5,9 @@ import os
 import numpy as np
 import pytest
 
+# see tests/test_extremes.py: passive OpenMP waiting on an oversubscribed host (no result changes)
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+
 from typer.testing import CliRunner
 
 from conftest import write_yaml
