@@ -111,6 +111,16 @@ class ForceCalculator:
             w = w + e["cs"] ** 2 * x ** (e["gamma"] - 1.0) / (e["gamma"] - 1.0)
         return w
 
+    def support_thermal_specific(self, gas: ParticleState) -> np.ndarray:
+        """Thermal energy per unit mass that supports gas against collapse (sink creation
+        checks): u for adiabatic gas, (3/2) P / rho otherwise (monatomic gas at the local
+        temperature; Bate, Bonnell & Price 1995)."""
+        if not self.hydro:
+            return np.zeros(gas.n)
+        if self.ecfg["type"] == "adiabatic":
+            return gas.u
+        return 1.5 * gas.P / np.maximum(gas.rho, 1e-300)
+
     # ------------------------------------------------------------------------------
     def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None, active=None) -> None:
         """Fill gas.acc, gas.dudt, gas.pot (+ rho, h, P, cs, omega, vsig, divv) and sinks.acc/pot.
