@@ -340,7 +340,7 @@ def plot_tradeoff(rs: list[dict], path: str, title: str = "", time_unit: str = "
         from matplotlib.ticker import NullFormatter
         ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel + f" (floor {tiny:g})")
+        ax.set_ylabel(ylabel + (f" (floor {tiny:g})" if np.any(y <= tiny) else ""), fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
 
