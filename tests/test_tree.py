@@ -152,3 +152,48 @@ def test_deterministic_repeat():
     a = neighbours_symmetric(t, pos, h, None)
     b = neighbours_symmetric(build_tree(pos, np.ones(4000), 3), pos, h, None)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+@pytest.mark.parametrize("periodic", [False, True])
+def test_group_walk_equals_per_particle_walk(ndim, periodic):
+    """The grouped single-pass queries return exactly the per-particle walks' lists
+    (kept as references), for 1 and 2 threads, also when the output buffer overflows
+    into further waves, and with particles given in a random (non-Morton) order."""
+    import numba
+    from sphsim.physics import tree as T
+    rng = np.random.default_rng(13)
+    n = 6000
+    pos = rng.uniform(0, 1, (n, 3))
+    if ndim == 2:
+        pos[:, 2] = 0
+    box = np.array([1.0, 1.0, 1.0 if ndim == 3 else 0.0]) if periodic else np.zeros(3)
+    nn = 57 if ndim == 3 else 20
+    hbar = (nn / n / (4 / 3 * np.pi)) ** (1 / 3) if ndim == 3 else (nn / n / np.pi) ** 0.5
+    h = hbar * rng.uniform(0.7, 1.4, n) * (1 + 2 * (rng.uniform(size=n) < 0.01))
+    t = build_tree(pos, np.ones(n), ndim)
+    tree_set_hmax(t, h)
+    ref_s = T._sym_all(t.spos, t.sh, t.hmax, t.order, t.next, t.leaf, t.start, t.count,
+                       t.bmin, t.bmax, box)
+    q = np.ascontiguousarray(pos[rng.permutation(n)[:2500]])
+    r = 1.2 * h[:2500]
+    ref_g = T._gather_all(t.spos, t.order, t.next, t.leaf, t.start, t.count, t.bmin, t.bmax,
+                          box, q, r)
+    nt = numba.get_num_threads()
+    est = dict(T._EST)
+    try:
+        for threads, e in ((nt, None), (1, None), (nt, 1.0)):
+            numba.set_num_threads(threads)
+            if e is not None:  # tiny first buffer: forces several waves
+                T._EST["gather"] = T._EST["sym"] = e
+            g = neighbours_gather(t, pos, q, r, box)
+            if e is not None:
+                T._EST["gather"] = T._EST["sym"] = e
+            s = neighbours_symmetric(t, pos, h, box)
+            for a, b in ((g, ref_g), (s, ref_s)):
+                assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    finally:
+        numba.set_num_threads(nt)
+        T._EST.update(est)
+    # lists really are non-trivial
+    assert 20 < ref_s[0][-1] / n < 200

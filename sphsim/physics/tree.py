@@ -26,15 +26,24 @@ All node quantities refer to particles in *sorted* order; ``order[k]`` is the or
 index of sorted particle ``k``. Positions are (N, 3) float64, 2D runs have z = 0.
 
 Neighbour queries return CSR lists (offsets int64 of length M + 1, idx int64 original
-particle indices, ascending within each query); they are computed in two passes
-(count, fill) over a ``prange`` so results do not depend on the number of threads.
+particle indices, ascending within each query). Group walk (Barnes 1990 style, as in
+the gravity walk): queries are taken in Morton order in groups of <= ``GROUP_MAX`` whose
+box side stays below twice their largest radius; one stackless walk per group collects
+the particles within reach of the group box (gap < max(R_group, H_j) for the symmetric
+query), packed once in ascending original index, so every query's list comes out sorted
+with one branch-free pass over the candidates (no per-list sort). Single pass: each
+``prange`` chunk appends into its own slice of an output buffer (a chunk that runs out
+stops and resumes in a further wave with a doubled buffer); the lists are then copied
+into CSR order. Each list depends only on its query, so results are identical for any
+number of threads and equal to the per-particle walks ``_gather_all`` / ``_sym_all``
+(kept as references; ``_sym_walk`` is also used by hydro's active-subset query).
 """
 from __future__ import annotations
 
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, get_num_threads
 
 LEVELS = 21          # Morton levels per key (21 * 3 = 63 bits)
 MAX_DEPTH = 200      # hard cap on total tree depth (termination guarantee)
@@ -756,12 +765,283 @@ def _box_arr(box):
     return b
 
 
+@njit(cache=True, inline="always")
+def _gap(alo, ahi, blo, bhi, L):
+    """Separation along one axis of intervals [alo, ahi] and [blo, bhi] (>= 0; minimum
+    image of the centres where periodic, L > 0)."""
+    if L > 0.0:
+        dc = 0.5 * (alo + ahi) - 0.5 * (blo + bhi)
+        dc -= L * np.floor(dc / L + 0.5)
+        t = abs(dc) - 0.5 * (ahi - alo) - 0.5 * (bhi - blo)
+    else:
+        t = alo - bhi
+        t2 = blo - ahi
+        if t2 > t:
+            t = t2
+    return t if t > 0.0 else 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _nb_group(gs, ge, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, count, bmin,
+              bmax, box, sym, slack, periodic, out, o0, cap, qstart, qcnt, base,
+              cj, co, px, py, pz, ph, po, ok):
+    """Neighbour lists of the queries gs..ge-1 (one group): one tree walk for the group,
+    candidates packed in ascending original index, then one pass per query with
+    branch-free appends into out[o0 : o0 + cap]. Returns the number of slots used, or -1
+    if the group does not fit (nothing is recorded then)."""
+    lo0 = qpos[gs, 0]
+    lo1 = qpos[gs, 1]
+    lo2 = qpos[gs, 2]
+    hi0 = lo0
+    hi1 = lo1
+    hi2 = lo2
+    R = 0.0
+    for k in range(gs, ge):
+        x = qpos[k, 0]
+        lo0 = min(lo0, x)
+        hi0 = max(hi0, x)
+        x = qpos[k, 1]
+        lo1 = min(lo1, x)
+        hi1 = max(hi1, x)
+        x = qpos[k, 2]
+        lo2 = min(lo2, x)
+        hi2 = max(hi2, x)
+        R = max(R, qr[k])
+    L0 = box[0]
+    L1 = box[1]
+    L2 = box[2]
+    # walk: candidate particles from leaves whose box is within reach of the group box
+    nn = nxt.shape[0]
+    nd = 0
+    nc = 0
+    while nd < nn:
+        Rn = R if R > nh[nd] else nh[nd]
+        Rn += slack
+        t = _gap(bmin[nd, 0], bmax[nd, 0], lo0, hi0, L0)
+        d2 = t * t
+        t = _gap(bmin[nd, 1], bmax[nd, 1], lo1, hi1, L1)
+        d2 += t * t
+        t = _gap(bmin[nd, 2], bmax[nd, 2], lo2, hi2, L2)
+        d2 += t * t
+        if d2 >= Rn * Rn:
+            nd = nxt[nd]
+            continue
+        if leaf[nd]:
+            s = start[nd]
+            for j in range(s, s + count[nd]):
+                Rj = R if R > sh[j] else sh[j]
+                Rj += slack
+                t = _gap(spos[j, 0], spos[j, 0], lo0, hi0, L0)
+                d2 = t * t
+                t = _gap(spos[j, 1], spos[j, 1], lo1, hi1, L1)
+                d2 += t * t
+                t = _gap(spos[j, 2], spos[j, 2], lo2, hi2, L2)
+                d2 += t * t
+                if d2 < Rj * Rj:
+                    if nc >= cj.shape[0]:
+                        return -2 - nc  # candidate buffers too small
+                    cj[nc] = j
+                    co[nc] = order[j]
+                    nc += 1
+            nd = nxt[nd]
+        else:
+            nd += 1
+    # pack candidates in ascending original index (then every list comes out sorted)
+    perm = np.argsort(co[:nc])
+    for k in range(nc):
+        j = cj[perm[k]]
+        px[k] = spos[j, 0]
+        py[k] = spos[j, 1]
+        pz[k] = spos[j, 2]
+        ph[k] = sh[j] if sym else 0.0
+        po[k] = order[j]
+    used = 0
+    for k in range(gs, ge):
+        if used + nc > cap:
+            return -1
+        q0 = qpos[k, 0]
+        q1 = qpos[k, 1]
+        q2 = qpos[k, 2]
+        ri = qr[k]
+        w = o0 + used
+        m = 0
+        if periodic:
+            for c in range(nc):
+                dx = px[c] - q0
+                dx -= L0 * np.floor(dx / L0 + 0.5) if L0 > 0.0 else 0.0
+                dy = py[c] - q1
+                dy -= L1 * np.floor(dy / L1 + 0.5) if L1 > 0.0 else 0.0
+                dz = pz[c] - q2
+                dz -= L2 * np.floor(dz / L2 + 0.5) if L2 > 0.0 else 0.0
+                rr = ri if ri > ph[c] else ph[c]
+                ok[c] = dx * dx + dy * dy + dz * dz < rr * rr
+        else:
+            for c in range(nc):
+                dx = px[c] - q0
+                dy = py[c] - q1
+                dz = pz[c] - q2
+                rr = ri if ri > ph[c] else ph[c]
+                ok[c] = dx * dx + dy * dy + dz * dz < rr * rr
+        for c in range(nc):
+            out[w + m] = po[c]
+            m += ok[c]
+        r = qrow[k]
+        qstart[r] = base + w
+        qcnt[r] = m
+        used += m
+    return used
+
+
+@njit(cache=True, parallel=True)
+def _nb_wave(nchunk, B, gof, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, count,
+             bmin, bmax, box, sym, slack, out, cap, base, gnext, ccap, qstart, qcnt):
+    """One wave: chunk c handles blocks of B groups c, c + nchunk, ... from position
+    gnext[c] on, appending into out[c * cap : (c + 1) * cap]; stops when full."""
+    ng = gof.shape[0] - 1
+    periodic = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
+    for c in prange(nchunk):
+        if gnext[c] < 0:
+            continue
+        n = max(ccap[c], 64)
+        cj = np.empty(n, dtype=np.int64)
+        co = np.empty(n, dtype=np.int64)
+        px = np.empty(n)
+        py = np.empty(n)
+        pz = np.empty(n)
+        ph = np.empty(n)
+        po = np.empty(n, dtype=np.int64)
+        ok = np.empty(n, dtype=np.int64)
+        used = 0
+        p = gnext[c]
+        while True:
+            blk = c + (p // B) * nchunk
+            g = blk * B + p % B
+            if blk * B >= ng:
+                gnext[c] = -1
+                break
+            if g >= ng or g >= (blk + 1) * B:
+                p = (p // B + 1) * B
+                continue
+            u = _nb_group(gof[g], gof[g + 1], qpos, qr, qrow, spos, sh, nh, order, nxt, leaf,
+                          start, count, bmin, bmax, box, sym, slack, periodic, out,
+                          c * cap + used, cap - used, qstart, qcnt, base,
+                          cj, co, px, py, pz, ph, po, ok)
+            if u <= -2:
+                n = max(2 * n, -u)
+                cj = np.empty(n, dtype=np.int64)
+                co = np.empty(n, dtype=np.int64)
+                px = np.empty(n)
+                py = np.empty(n)
+                pz = np.empty(n)
+                ph = np.empty(n)
+                po = np.empty(n, dtype=np.int64)
+                ok = np.empty(n, dtype=np.int64)
+                continue
+            if u < 0:
+                gnext[c] = p
+                break
+            used += u
+            p += 1
+        ccap[c] = n
+
+
+@njit(cache=True, parallel=True)
+def _nb_assemble(flat, qstart, qcnt):
+    m = qcnt.shape[0]
+    off = np.empty(m + 1, dtype=np.int64)
+    off[0] = 0
+    for i in range(m):
+        off[i + 1] = off[i] + qcnt[i]
+    idx = np.empty(off[m], dtype=np.int64)
+    for i in prange(m):
+        s = qstart[i]
+        o = off[i]
+        for k in range(qcnt[i]):
+            idx[o + k] = flat[s + k]
+    return off, idx
+
+
+@njit(cache=True)
+def _query_groups(q, r, gmax):
+    """Consecutive (Morton-sorted) queries into groups of <= gmax whose box side stays
+    below twice their largest radius."""
+    m = q.shape[0]
+    gof = np.empty(m + 1, dtype=np.int64)
+    gof[0] = 0
+    ng = 0
+    s = 0
+    lo = q[0].copy()
+    hi = q[0].copy()
+    R = r[0]
+    for k in range(1, m):
+        Rn = max(R, r[k])
+        ext = 0.0
+        for d in range(3):
+            e = max(hi[d], q[k, d]) - min(lo[d], q[k, d])
+            ext = max(ext, e)
+        if k - s >= gmax or ext > 2.0 * Rn:
+            ng += 1
+            gof[ng] = k
+            s = k
+            for d in range(3):
+                lo[d] = q[k, d]
+                hi[d] = q[k, d]
+            R = r[k]
+        else:
+            for d in range(3):
+                lo[d] = min(lo[d], q[k, d])
+                hi[d] = max(hi[d], q[k, d])
+            R = Rn
+    ng += 1
+    gof[ng] = m
+    return gof[: ng + 1].copy()
+
+
+GROUP_MAX = 32  # queries per group walk (measured best of 8-64 at N = 1e5)
+_EST = {"gather": 128.0, "sym": 96.0}
+
+
+def _nb_run(tree: Tree, gof, qpos, qr, qrow, sym, nh, boxa, nrows, kind):
+    ng = gof.shape[0] - 1
+    nthreads = get_num_threads()
+    B = 4
+    nblk = (ng + B - 1) // B
+    nchunk = max(1, min(nblk, 8 * nthreads))
+    m = qpos.shape[0]
+    scale = max(float(np.abs(tree.bmin[0]).max()), float(np.abs(tree.bmax[0]).max()),
+                float(np.abs(qpos).max()) if m else 0.0, float(boxa.max()))
+    slack = 1e-12 * scale
+    cap = int(_EST[kind] * m / nchunk) + 4096
+    gnext = np.zeros(nchunk, dtype=np.int64)
+    ccap = np.full(nchunk, 1024, dtype=np.int64)
+    qstart = np.zeros(nrows, dtype=np.int64)
+    qcnt = np.zeros(nrows, dtype=np.int64)
+    bufs = []
+    base = 0
+    while True:
+        buf = np.empty(nchunk * cap, dtype=np.int64)
+        _nb_wave(nchunk, B, gof, qpos, qr, qrow, tree.spos, tree.sh, nh, tree.order, tree.next,
+                 tree.leaf, tree.start, tree.count, tree.bmin, tree.bmax, boxa, sym, slack,
+                 buf, cap, base, gnext, ccap, qstart, qcnt)
+        bufs.append(buf)
+        base += buf.shape[0]
+        if np.all(gnext < 0):
+            break
+        cap *= 2
+    flat = bufs[0] if len(bufs) == 1 else np.concatenate(bufs)
+    off, idx = _nb_assemble(flat, qstart, qcnt)
+    if m:
+        _EST[kind] = max(8.0, 1.25 * idx.shape[0] / m)
+    return off, idx
+
+
 def neighbours_gather(tree: Tree, pos, query_pos, radius, box=None):
     """All particles j with |x_j - q_i| < radius[i] for each query point q_i.
 
     ``pos`` must be the positions the tree was built from (the tree's sorted copy is used).
     ``box`` (3,) periodic period per axis, 0 = open; minimum-image distances where > 0.
     Returns CSR ``(offsets (M+1,) int64, idx int64)``; idx ascending within each query.
+    Queries are Morton-sorted and grouped (``_query_groups``); one tree walk per group.
     """
     if pos is not None and np.shape(pos)[0] != tree.n:
         raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
@@ -769,8 +1049,17 @@ def neighbours_gather(tree: Tree, pos, query_pos, radius, box=None):
     r = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, dtype=np.float64), (q.shape[0],)))
     check_finite("query_pos", q)
     check_finite("radius", r)
-    return _gather_all(tree.spos, tree.order, tree.next, tree.leaf, tree.start, tree.count,
-                       tree.bmin, tree.bmax, _box_arr(box), q, r)
+    boxa = _box_arr(box)
+    m = q.shape[0]
+    if m == 0:
+        return np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    keys = _morton_keys(q, tree.ndim, tree.centre[0], float(tree.half[0]))
+    perm = np.argsort(keys, kind="stable").astype(np.int64)
+    qs = np.ascontiguousarray(q[perm])
+    rs = np.ascontiguousarray(np.abs(r[perm]))
+    gof = _query_groups(qs, rs, GROUP_MAX)
+    nh = np.zeros(tree.n_nodes)
+    return _nb_run(tree, gof, qs, rs, perm, False, nh, boxa, m, "gather")
 
 
 def neighbours_symmetric(tree: Tree, pos, h, box=None):
@@ -778,12 +1067,14 @@ def neighbours_symmetric(tree: Tree, pos, h, box=None):
 
     ``h`` is the support radius per particle (original order); node maxima are refreshed
     here (``tree_set_hmax``). Returns CSR ``(offsets (N+1,), idx)`` indexed by original
-    particle index, idx ascending within each list.
+    particle index, idx ascending within each list. Groups of Morton-consecutive
+    particles share one tree walk (node test: box gap < max(H_group, hmax_node)).
     """
     if pos is not None and np.shape(pos)[0] != tree.n:
         raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
     h = np.asarray(h, dtype=np.float64)
     check_finite("h", np.broadcast_to(h, (tree.n,)))
     tree_set_hmax(tree, h)
-    return _sym_all(tree.spos, tree.sh, tree.hmax, tree.order, tree.next, tree.leaf,
-                    tree.start, tree.count, tree.bmin, tree.bmax, _box_arr(box))
+    boxa = _box_arr(box)
+    gof = _query_groups(tree.spos, tree.sh, GROUP_MAX)
+    return _nb_run(tree, gof, tree.spos, tree.sh, tree.order, True, tree.hmax, boxa, tree.n, "sym")
