@@ -309,3 +309,19 @@ def test_dt_min_guard_stops_with_exit_3(tmp_path):
     assert 0 < float(rows[-1]["time"]) < 1.5
     ck = sorted(glob.glob(os.path.join(out, "checkpoints", "checkpoint_*.hdf5")))
     assert ck and ck[-1].endswith(f"{int(rows[-1]['step']):010d}.hdf5")
+
+
+@pytest.mark.xfail(reason="integrate._particle_dt: for gas with hydro the acceleration criterion uses "
+                          "L = H/2 and ignores the gravitational softening, so close gravitating pairs "
+                          "(eps << h) are under-resolved in time; see the test docstring", strict=False)
+def test_energy_noisy_ics_default_integrator(tmp_path):
+    """Random-placed warm sphere, N = 300, softening 0.01 << h ~ 0.37, default integrator.
+
+    Measured: |dE|/E = 3.7e-2 after 40 steps with eta_accel = 0.05; 6e-4 with eta_accel =
+    0.005; 8e-5 with a lattice; 1.9e-3 with gravity off -- the energy error comes from pairs
+    closer than h orbiting each other on the softening scale, which dt_a = sqrt(eta H/2 / |a|)
+    does not resolve. Proposed fix: L = min(H/2, 2.8 eps_i) when gravity is on (GADGET-2 uses
+    the softening for the acceleration criterion)."""
+    r, out = run_case(tmp_path, sphere(300, U_VIR), 40)
+    assert check_outcome(r, out) == 0
+    assert float(read_diag(out)[-1]["energy_error"]) < 5e-3
