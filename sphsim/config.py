@@ -177,10 +177,11 @@ class Config(_M):
 
 
 # ---------------------------------------------------------------------------------------
+# measured in docs/accuracy.md (bench tradeoff): theta 1.8 saves <= 13% of a step for 13-45x the force error
 PRESETS = {
-    "fast": {"physics": {"gravity": {"theta": 1.0, "multipole": 1}}, "integrator": {"courant": 0.4}},
+    "fast": {"physics": {"gravity": {"theta": 1.0, "multipole": 2}}, "integrator": {"courant": 0.4}},
     "balanced": {"physics": {"gravity": {"theta": 0.7, "multipole": 2}}, "integrator": {"courant": 0.3}},
-    "accurate": {"physics": {"gravity": {"theta": 0.5, "multipole": 2}}, "integrator": {"courant": 0.15}},
+    "accurate": {"physics": {"gravity": {"theta": 0.5, "multipole": 2}}, "integrator": {"courant": 0.2}},
 }
 
 

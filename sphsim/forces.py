@@ -143,6 +143,22 @@ class ForceCalculator:
             sinks.acc = np.zeros((sinks.n, 3))
             sinks.pot = np.zeros(sinks.n)
         tree = None
+        if n == 0:  # every gas particle accreted: only sinks remain
+            self.pot_ext = None
+            gas.acc, gas.pot = acc, pot
+            self.tree = None
+            if sinks.n and self.gravity and sinks.n > 1:
+                from sphsim.physics import gravity as Gm
+                a_ss, p_ss = Gm.gravity_direct(sinks.pos, sinks.mass, sinks.racc.copy(), self.G)
+                sinks.acc += a_ss
+                sinks.pot += p_ss
+            if sinks.n and self.ext is not None:
+                from sphsim.physics import potentials
+                a_s, p_s = potentials.external_acceleration(self.ext_id, self.ext_params, sinks.pos, self.G)
+                sinks.acc += a_s
+                self.pot_ext = np.zeros(0)
+                self.pot_ext_sinks = p_s
+            return
         need_tree = self.hydro or (self.gravity and self.gcfg["method"] == "tree")
         if need_tree:
             from sphsim.physics import tree as T

@@ -10,7 +10,9 @@ and energies at the force time:
 
 Step criteria per particle (global step = minimum):
     Courant      dt_C = C (H/2) / v_sig            (Monaghan 1997; H/2 = h for the M4 kernel)
-    acceleration dt_a = sqrt(eta_a L / |a|),  L = H/2 for gas with hydro, else the softening
+    acceleration dt_a = sqrt(eta_a L / |a|),  L = H/2 for gas with hydro, and with gravity on
+                 L = min(H/2, 2.8 eps) (the spline-softening length; GADGET-2 uses eps), so
+                 close gravitating pairs are resolved in time when eps << h
     energy       dt_u = 0.3 u / |du/dt|  where du/dt < 0  (keeps u positive)
 """
 from __future__ import annotations
@@ -20,7 +22,7 @@ from numba import njit, prange
 
 
 @njit(cache=True, parallel=True)
-def _particle_dt(h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic):
+def _particle_dt(h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic, use_grav):
     n = h.shape[0]
     out = np.empty(n)
     for i in prange(n):
@@ -30,6 +32,8 @@ def _particle_dt(h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic
             if vsig[i] > 0.0:
                 dt = min(dt, courant * hh / vsig[i])
             L = max(hh, 1e-300)
+            if use_grav and 2.8 * soft[i] < L:
+                L = 2.8 * soft[i]
         else:
             L = soft[i]
         a2 = acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2]
@@ -41,10 +45,12 @@ def _particle_dt(h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic
     return out
 
 
-def particle_timesteps(gas, courant, eta, soft, use_hydro, adiabatic):
-    """Per-particle step from the Courant, acceleration and energy criteria (array of length N)."""
+def particle_timesteps(gas, courant, eta, soft, use_hydro, adiabatic, use_grav=False):
+    """Per-particle step from the Courant, acceleration and energy criteria (array of length N).
+
+    ``soft``: Plummer-equivalent softening per particle (used when ``use_grav`` or no hydro)."""
     return _particle_dt(gas.h, gas.vsig, gas.acc, gas.u, gas.dudt, soft, float(courant), float(eta),
-                        bool(use_hydro), bool(adiabatic))
+                        bool(use_hydro), bool(adiabatic), bool(use_grav))
 
 
 def sink_timesteps(sinks, eta):

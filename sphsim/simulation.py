@@ -270,7 +270,8 @@ class Simulation:
     def choose_dt(self) -> float:
         ic = self.cfg["integrator"]
         soft = self.forces.softening(self.gas) if self.forces.gravity else np.full(self.gas.n, 1.0)
-        dts = integrate.particle_timesteps(self.gas, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic)
+        dts = integrate.particle_timesteps(self.gas, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
+                                               self.forces.gravity)
         dt = float(dts.min()) if self.gas.n else np.inf
         self._dt_argmin = int(np.argmin(dts)) if self.gas.n else -1
         if self.sinks.n:
@@ -339,12 +340,16 @@ class Simulation:
         Saitoh & Makino 2009 limiter) and their opening half kick."""
         ic = self.cfg["integrator"]
         g, nd = self.gas, self.ndim
+        if g.n == 0:  # only sinks left
+            self._block_info = (0, 1, 0)
+            return self.do_step(block_dt)
         R = int(ic["max_rungs"])
         nt = 1 << R
         tau = block_dt / nt
         hyd_u = self.adiabatic and self.hydro
         soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-        dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic)
+        dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
+                                               self.forces.gravity)
         rung = integrate.rungs_for(dts, block_dt, R, int(ic["min_rung"]))
         rung = self._limit(rung, np.arange(g.n))
         length = np.left_shift(np.int64(1), (R - rung)).astype(np.int64)
@@ -396,7 +401,8 @@ class Simulation:
             if nxt < nt:
                 idx = np.flatnonzero(active)
                 soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-                dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic)
+                dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
+                                               self.forces.gravity)
                 rnew = integrate.rungs_for(dts[idx], block_dt, R, int(ic["min_rung"]))
                 # a longer step must start on a multiple of its own length
                 for _ in range(R + 1):

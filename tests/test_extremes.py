@@ -311,9 +311,6 @@ def test_dt_min_guard_stops_with_exit_3(tmp_path):
     assert ck and ck[-1].endswith(f"{int(rows[-1]['step']):010d}.hdf5")
 
 
-@pytest.mark.xfail(reason="integrate._particle_dt: for gas with hydro the acceleration criterion uses "
-                          "L = H/2 and ignores the gravitational softening, so close gravitating pairs "
-                          "(eps << h) are under-resolved in time; see the test docstring", strict=False)
 def test_energy_noisy_ics_default_integrator(tmp_path):
     """Random-placed warm sphere, N = 300, softening 0.01 << h ~ 0.37, default integrator.
 

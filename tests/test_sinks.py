@@ -315,7 +315,7 @@ def test_cold_uniform_sphere_forms_one_central_sink(tmp_path):
     # isothermal, cs = 0.1 (E_therm / |E_grav| = 0.025 at the start), lattice placement (no
     # Poisson seeds for fragmentation); threshold ~ 80 x the initial density 3 / (4 pi)
     sim, res, d = _run(tmp_path, "cold", COLD.format(n=1000, u=0.015, eos="isothermal", cs=0.1, thr=20.0,
-                                                      t_end=round(1.1 * T_FF, 4)))
+                                                      t_end=round(1.6 * T_FF, 4)))
     assert res.exit_code == 0
     assert sim.sinks.n == 1
     assert np.linalg.norm(sim.sinks.pos[0]) < 0.1

@@ -496,7 +496,8 @@ class SinkModel:
                 order = np.lexsort((gas.ids[cand], gas.pot[cand]))
                 cand = np.ascontiguousarray(cand[order])
                 off, nb = self._groups(gas, cand, b)
-                uth = (np.ascontiguousarray(forces.thermal_specific(gas), dtype=np.float64)
+                uth = (np.ascontiguousarray(getattr(forces, 'support_thermal_specific', forces.thermal_specific)(gas),
+                                            dtype=np.float64)
                        if self.check_bound else np.zeros(gas.n))
                 eps = self._softening(forces, gas) if self.check_bound else np.zeros(gas.n)
                 # particles accreted in step 1 cannot join a new group (taken = removed)
