@@ -1,13 +1,13 @@
-# Sod shock tube (code units, hydro only), periodic box [-1,1] x [-0.05,0.05]^2.
+# Sod shock tube (code units, hydro only), periodic box [-1,1] x [-0.07,0.07]^2.
 # Compare at t = 0.2 with the exact Riemann solution in |x| < 0.5 (sphsim.analytic).
 scenario: sod                    # generator sphsim/scenarios/sod.py
 dimensions: 3                    # 3D tube with a thin cross-section
 units: code                      # dimensionless
 domain:
   periodic: true                 # periodic in x, y, z (second interface at the box edge)
-  box_size: null                 # take the generator's box (2, 0.1, 0.1)
+  box_size: null                 # take the generator's box (2, 0.14, 0.14)
 initial_conditions:
-  n_particles: 20000             # target count (cubic lattice: rounded to 90 k^3)
+  n_particles: 22050             # target count (cubic lattice: 9 k^3 / cross_section; k = 7 here)
   seed: 1                        # same seed -> identical particles
   rho_left: 1.0                  # density, x < 0
   P_left: 1.0                    # pressure, x < 0
@@ -15,7 +15,7 @@ initial_conditions:
   P_right: 0.1                   # pressure, x > 0
   gamma: 1.6667                  # must match physics.eos.gamma
   tube_length: 2.0               # periodic length along x
-  cross_section: 0.1             # side of the periodic cross-section
+  cross_section: 0.14            # side of the periodic cross-section (right-side H = 0.44 W < W/2)
   placement: cubic               # cubic lattices, spacing ratio 2, equal masses
 physics:
   gravity:
@@ -24,7 +24,9 @@ physics:
   hydro:
     enabled: true                # SPH
     kernel: cubic_spline         # M4 kernel
-    n_neighbours: 50             # neighbours
+    n_neighbours: 120            # the rarefaction stretches the lattice 2x along x: with 50 the kernel
+                                 # spans only 1.4 x-spacings there and the star state is 15% off
+                                 # at every resolution (docs/validation/README.md)
   eos:
     type: adiabatic              # ideal gas
     gamma: 1.6667                # 5/3

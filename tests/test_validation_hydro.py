@@ -51,25 +51,32 @@ def sod_metrics(snap):
     t = snap.time
     pl = (x > s.u_star * t + 0.35 * (SOD_SHOCK - s.u_star * t)) & (x < SOD_SHOCK - 0.03)
     plateau = float(np.median(g.rho[pl]))
-    return dict(l1=l1, shock=xs, plateau=plateau, plateau_exact=s.rho_star_R, n=int(sel.sum()))
+    # left star state (between the rarefaction tail and the contact): the quantity that was
+    # 15% high with 50 neighbours on the 3D cubic lattice (kernel too short along x)
+    c_star = math.sqrt(5 / 3 * s.p_star / s.rho_star_L)
+    tail, contact = (s.u_star - c_star) * t, s.u_star * t
+    ls = (x > tail + 0.25 * (contact - tail)) & (x < contact - 0.25 * (contact - tail))
+    star_left = float(np.median(g.rho[ls]))
+    return dict(l1=l1, shock=xs, plateau=plateau, plateau_exact=s.rho_star_R,
+                star_left=star_left, star_left_exact=s.rho_star_L, n=int(sel.sum()))
 
 
-@pytest.mark.xfail(strict=False, reason="open: at 5000 particles (cross-section 0.2) the measured "
-                   "shock is at 0.328 (-11%), the right plateau 0.215 (-6.6%) and the left star "
-                   "state rho 0.555 / P 0.37 (exact 0.480 / 0.294); energy conserved to 2e-5")
 def test_sod_fast():
-    """Low resolution (5000 particles): shock position within 3%, plateau within 5%.
-    (cross-section 0.2: with 0.1 the right-side H would exceed half the period.)"""
+    """Default suite: the 2D tube (5400 particles, 50 neighbours; in 2D the kernel spans
+    4 spacings, 2.8 along x after the rarefaction's 2x stretch).  Exact: shock 0.3689,
+    plateau 0.2298, left star 0.4797.  Measured: shock 0.368, plateau 0.224, L1 0.011."""
     import tempfile
     with tempfile.TemporaryDirectory() as d:
-        snaps = _run("sod.yaml", d, "initial_conditions.n_particles=5000",
-                     "initial_conditions.cross_section=0.2", "output.snapshot_dt=0.2")
+        snaps = _run("sod.yaml", d, "dimensions=2", "initial_conditions.n_particles=5400",
+                     "initial_conditions.cross_section=0.24", "physics.hydro.n_neighbours=50",
+                     "output.snapshot_dt=0.2")
         snap = read_snapshot(snaps[-1])
         assert snap.time == pytest.approx(0.2)
         m = sod_metrics(snap)
-        assert abs(m["shock"] - SOD_SHOCK) < 0.03 * SOD_SHOCK, m
-        assert abs(m["plateau"] / m["plateau_exact"] - 1) < 0.05, m
-        assert m["l1"] < 0.03, m
+        assert abs(m["shock"] - SOD_SHOCK) < 0.02 * SOD_SHOCK, m
+        assert abs(m["plateau"] / m["plateau_exact"] - 1) < 0.04, m
+        assert abs(m["star_left"] / m["star_left_exact"] - 1) < 0.03, m
+        assert m["l1"] < 0.02, m
 
 
 def _plot_sod(snaps_by_n, path):
@@ -96,26 +103,33 @@ def _plot_sod(snaps_by_n, path):
     plt.close(fig)
 
 
+# 3D, configs/sod.yaml (120 neighbours): k = 7 right-side cells across the cross-section W in
+# both runs, so the x spacing is W / 7 and halves from the first to the second (= default) run
+SOD_RUNS = ((11025, 0.28), (22050, 0.14))
+
+
 @pytest.mark.slow
 def test_sod_two_resolutions(tmp_path):
     res = []
-    for n in (8000, 27000):   # particle spacing ratio 1.5
+    for n, w in SOD_RUNS:
         snaps = _run("sod.yaml", tmp_path / f"n{n}", f"initial_conditions.n_particles={n}",
-                     "initial_conditions.cross_section=0.2", "output.snapshot_dt=0.2")
+                     f"initial_conditions.cross_section={w}", "output.snapshot_dt=0.2")
         snap = read_snapshot(snaps[-1])
         res.append((n, snap, sod_metrics(snap)))
     os.makedirs(DOCS, exist_ok=True)
     _plot_sod([(n, s) for n, s, _ in res], os.path.join(DOCS, "sod.png"))
     (n1, _, m1), (n2, _, m2) = res
-    # particle spacing scales as N^(-1/3): observed order in resolution length
-    order = math.log(m1["l1"] / m2["l1"]) / math.log((n2 / n1) ** (1 / 3))
+    # observed order in the particle spacing along x (W / 7)
+    order = math.log(m1["l1"] / m2["l1"]) / math.log(SOD_RUNS[0][1] / SOD_RUNS[1][1])
     with open(os.path.join(DOCS, "sod.txt"), "w") as f:
-        for n, _, m in res:
-            f.write(f"N={n} L1={m['l1']:.5f} shock={m['shock']:.4f} (exact {SOD_SHOCK}) "
-                    f"plateau={m['plateau']:.4f} (exact {m['plateau_exact']:.5f})\n")
+        for (n, w), (_, _, m) in zip(SOD_RUNS, res):
+            f.write(f"N={n} W={w} dx_right={w / 7:.4f} L1={m['l1']:.5f} shock={m['shock']:.4f} "
+                    f"(exact {SOD_SHOCK}) plateau={m['plateau']:.4f} (exact {m['plateau_exact']:.5f}) "
+                    f"left_star={m['star_left']:.4f} (exact {m['star_left_exact']:.5f})\n")
         f.write(f"L1 convergence order (in particle spacing) = {order:.2f}\n")
     assert abs(m2["shock"] - SOD_SHOCK) < 0.02 * SOD_SHOCK, m2
     assert abs(m2["plateau"] / m2["plateau_exact"] - 1) < 0.03, m2
+    assert abs(m2["star_left"] / m2["star_left_exact"] - 1) < 0.03, m2
     assert m2["l1"] < m1["l1"]
     assert 0.5 < order < 1.6
 
