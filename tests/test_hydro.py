@@ -275,3 +275,29 @@ def test_active_mask_bitwise_identical(ndim, box, nn, balsara):
     with pytest.raises(ValueError, match="active"):
         hydro_forces(tree, pos, vel, mass, h, rho, P, cs, om, alpha, ndim, 0, box,
                      active=np.flatnonzero(act), **kw)
+
+
+@pytest.mark.parametrize("nn,lo,hi", [(120, 0.96, 1.03), (50, 0.0, 0.8)])
+def test_pressure_gradient_on_stretched_lattice(nn, lo, hi):
+    """A cubic lattice stretched 2.08x along x (the Sod rarefaction's expansion from rho 1 to
+    0.48) with a long-wavelength pressure wave P = 1 + 0.01 sin(k x): a_x = -dP/dx / rho.
+    With 120 neighbours (cubic spline) the kernel spans 1.9 x-spacings and the SPH gradient is
+    within 3%; with 50 (1.4 spacings) it is ~45% low -- the cause of the wrong Sod star state
+    with 50 neighbours (configs/sod.yaml uses 120)."""
+    nx, ny = 48, 12
+    ax_, a_ = 2.08, 1.0
+    g = np.meshgrid((np.arange(nx) + 0.5) * ax_, (np.arange(ny) + 0.5) * a_,
+                    (np.arange(ny) + 0.5) * a_, indexing="ij")
+    pos = np.stack([c.ravel() for c in g], axis=1)
+    box = np.array([nx * ax_, ny * a_, ny * a_])
+    m = np.full(pos.shape[0], ax_ * a_ * a_)   # rho = 1
+    tree = build_tree(pos, m, 3)
+    h, rho, om, _ = compute_density(tree, pos, m, np.zeros(len(m)), 3, 0, nn, box)
+    k = 2 * np.pi / box[0]
+    P = 1.0 + 0.01 * np.sin(k * pos[:, 0])
+    cs = np.ones(len(m))
+    acc, *_ = hydro_forces(tree, pos, np.zeros_like(pos), m, h, rho, P, cs, om, 0.0, 3, 0, box)
+    exact = -0.01 * k * np.cos(k * pos[:, 0]) / rho
+    ratio = np.sum(acc[:, 0] * exact) / np.sum(exact * exact)
+    assert lo < ratio < hi, ratio
+    assert np.max(np.abs(acc[:, 1:])) < 1e-3 * np.max(np.abs(exact))
