@@ -32,7 +32,10 @@ physics:
   eos:
     type: barotropic             # P = c_s^2 rho [1 + (rho/rho_crit)^(gamma-1)]
     cs: 0.0628307                # isothermal sound speed [au/yr] from alpha_therm (above)
-    rho_crit: 1.6837e-8          # 1e-14 g/cm^3 in msun/au^3: gas stiffens above it
+    rho_crit: 1.6837e-6          # 1e-12 g/cm^3 in msun/au^3: gas stiffens above it (high, so the
+                                 # collapse stays isothermal until the sink forms: at 6000
+                                 # particles a 1e-14 g/cm^3 first core is pressure supported
+                                 # and fails the sink energy checks; see docs/scenarios.md)
     gamma: 1.4                   # stiff index above rho_crit (H2, first core)
   viscosity:
     alpha: 1.0                   # artificial viscosity alpha
@@ -40,7 +43,7 @@ physics:
     switch: balsara              # limits viscous angular-momentum transport in the disk
   sinks:
     enabled: true                # the protostar forms as a sink
-    density_threshold: 1.6837e-7 # 1e-13 g/cm^3 in msun/au^3 (10 rho_crit)
+    density_threshold: 1.6837e-7 # 1e-13 g/cm^3 in msun/au^3 (0.1 rho_crit: collapsing isothermal gas)
     accretion_radius: 50.0       # [au]; the disk extends from here to ~ 360 au
     strict: false                # accrete every particle entering the radius
     merge: true                  # merge sinks that overlap and are bound
