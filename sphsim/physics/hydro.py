@@ -222,14 +222,18 @@ def _sym_subset(slots, spos, sh, hmax, order, nxt, leaf, start, count, bmin, bma
 
 
 def _symmetric_rows(tree, h, targets, boxa):
-    """Symmetric neighbour rows for original particle indices ``targets`` (h = support radii)."""
+    """Symmetric neighbour rows for original particle indices ``targets`` (h = support radii).
+
+    Returns ``(targets', offs, idx)`` with ``targets'`` the same particles in tree (Morton)
+    order, for memory locality; row a belongs to targets'[a]."""
     from .tree import tree_set_hmax
     tree_set_hmax(tree, h)
     inv = np.empty(tree.n, dtype=np.int64)
     inv[tree.order] = np.arange(tree.n, dtype=np.int64)
-    slots = np.ascontiguousarray(inv[targets])
-    return _sym_subset(slots, tree.spos, tree.sh, tree.hmax, tree.order, tree.next, tree.leaf,
-                       tree.start, tree.count, tree.bmin, tree.bmax, boxa)
+    slots = np.ascontiguousarray(np.sort(inv[targets]))
+    offs, idx = _sym_subset(slots, tree.spos, tree.sh, tree.hmax, tree.order, tree.next,
+                            tree.leaf, tree.start, tree.count, tree.bmin, tree.bmax, boxa)
+    return np.ascontiguousarray(tree.order[slots]), offs, idx
 
 
 def _active_index(active, n, name="active"):
@@ -255,8 +259,11 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     outputs are computed; *every* inactive entry of all five returned arrays is 0.  Active
     particles still see all particles as neighbours, with the current pos, vel, h, rho, P, cs,
     omega, alpha (and the Balsara factor of their neighbours, recomputed from ``vel``), so
-    their results are bitwise identical to the all-active call; the cost scales with the
-    number of active particles and their neighbours.  With ``active``, ``neighbours`` (if
+    their results are bitwise identical to the all-active call.  Cost: the neighbour loops run
+    over the active particles only, plus (``balsara=True``) the div v / curl v loop over the
+    active particles and all their neighbours (the neighbours' Balsara factors enter the
+    viscosity); for a spatially compact 5% active set this is ~4x cheaper than the full call,
+    for a random 5% set (neighbours cover everything) about the same.  With ``active``, ``neighbours`` (if
     given) must hold one row per active particle, in ascending particle order.
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
@@ -288,7 +295,7 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     else:
         targets = act
         if neighbours is None:
-            offs, nbr = _symmetric_rows(tree, h, targets, boxa)
+            targets, offs, nbr = _symmetric_rows(tree, h, act, boxa)
         else:
             offs, nbr = neighbours
     offs = np.asarray(offs, dtype=np.int64)
@@ -306,8 +313,7 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
         if tree is None:
             raise ValueError("hydro_forces: active with balsara=True needs the tree (the "
                              "neighbours' Balsara factors need their own neighbour lists)")
-        ring = np.unique(nbr)
-        roffs, rnbr = _symmetric_rows(tree, h, ring, boxa)
+        ring, roffs, rnbr = _symmetric_rows(tree, h, np.unique(nbr), boxa)
         _divcurl(ring, pos, vel, mass, invh, fac, rho, omega, cs, roffs, rnbr, int(ndim),
                  int(kid), boxa, divv, curlv, fbal)
     if not balsara:
