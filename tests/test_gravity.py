@@ -1,4 +1,7 @@
 """Tree gravity against direct summation and analytic profiles (issue 3)."""
+import math
+import os
+
 import numba
 import numpy as np
 import pytest
@@ -193,3 +196,76 @@ def test_thread_count_independent():
     finally:
         numba.set_num_threads(nt)
     assert np.array_equal(a1, a2) and np.array_equal(p1, p2)
+
+
+# ----------------------------------------------------------------------------- free-fall collapse
+T_FF = math.pi / (2.0 * math.sqrt(2.0))  # = 1.1107 for M = R = G = 1
+
+
+def _freefall_factor(t, t_ff=T_FF):
+    """r(t) / r0 = cos^2(zeta), zeta + sin(2 zeta) / 2 = (pi / 2) t / t_ff: pressure-free
+    collapse of a shell enclosing mass M_enc, t_ff = (pi / 2) sqrt(r0^3 / (2 G M_enc))
+    (no shell crossing; e.g. Binney & Tremaine 2008, sec. 2.2). For the uniform sphere
+    M = R = G = 1 every shell has t_ff = pi / (2 sqrt 2) = 1.1107."""
+    rhs = 0.5 * math.pi * t / t_ff
+    lo, hi = 0.0, 0.5 * math.pi
+    for _ in range(80):
+        z = 0.5 * (lo + hi)
+        if z + 0.5 * math.sin(2 * z) < rhs:
+            lo = z
+        else:
+            hi = z
+    return math.cos(0.5 * (lo + hi)) ** 2
+
+
+def _lagrangian_radii(pos, m, fracs):
+    com = (m[:, None] * pos).sum(0) / m.sum()
+    r = np.linalg.norm(pos - com, axis=1)
+    o = np.argsort(r)
+    cm = np.cumsum(m[o]) / m.sum()
+    return np.array([r[o][min(np.searchsorted(cm, f), len(r) - 1)] for f in fracs])
+
+
+def _freefall(tmp_path, n, t_end):
+    from sphsim.config import load_config
+    from sphsim.simulation import Simulation
+    cfg = load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "uniform_sphere.yaml"), [
+        f"initial_conditions.n_particles={n}", f"time.t_end={t_end}", f"output.snapshot_dt={t_end}",
+        "output.checkpoint_wall_s=1e9"])
+    assert not cfg["physics"]["hydro"]["enabled"]
+    sim = Simulation(cfg, str(tmp_path / "ff"), progress=False, log_stdout=False)
+    fr = (0.05, 0.2, 0.5, 1.0)
+    r0 = _lagrangian_radii(sim.gas.pos, sim.gas.mass, fr)
+    res = sim.run()
+    assert res.exit_code == 0, res.message
+    assert sim.t == pytest.approx(t_end)
+    ratio = _lagrangian_radii(sim.gas.pos, sim.gas.mass, fr) / r0
+    # each shell's own t_ff from its discrete enclosed mass (the outermost lattice particle
+    # encloses M at r0 slightly > R); all are close to 1.1107 for a uniform sphere
+    mtot = sim.gas.mass.sum()
+    tff = [0.5 * math.pi * math.sqrt(r ** 3 / (2.0 * f * mtot)) for r, f in zip(r0, fr)]
+    assert np.allclose(tff, T_FF, rtol=0.1), tff
+    return ratio / np.array([_freefall_factor(t_end, x) for x in tff]) - 1.0
+
+
+def test_freefall_factor():
+    assert _freefall_factor(0.0) == pytest.approx(1.0)
+    assert _freefall_factor(T_FF * (1 - 1e-9)) < 1e-3
+    # small t: r = 1 - t^2 / 2 (a = -G M / r^2 = -1)
+    assert _freefall_factor(0.01) == pytest.approx(1 - 0.5e-4, abs=1e-8)
+
+
+def test_freefall_collapse_fast(tmp_path):
+    """2000 particles to t = 0.8 (radii shrink to ~0.63): 5, 20, 50 % Lagrangian radii
+    within 1% (measured <= 0.35%); the 100% radius (one surface particle of a coarse
+    lattice, spacing 0.13) within 6% (measured 4.1%)."""
+    err = _freefall(tmp_path, 2000, 0.8)
+    assert np.all(np.abs(err[:3]) < 0.01) and abs(err[3]) < 0.06, err
+
+
+@pytest.mark.slow
+def test_freefall_collapse_30k(tmp_path):
+    """Issue 3: 3e4 particles, t = 1.0 (radii ~0.35 of their start): 5, 20, 50, 100 %
+    Lagrangian radii within 2% of the analytic free fall."""
+    err = _freefall(tmp_path, 30000, 1.0)
+    assert np.all(np.abs(err) < 0.02), err

@@ -12,17 +12,19 @@ i.e. exactly Newtonian for r >= h. A pair (i, j) uses ``eps_ij = max(eps_i, eps_
 Coincident particles (r = 0) exert no force on each other; with eps = 0 their (infinite)
 mutual potential is skipped.
 
-Tree walk (Barnes & Hut 1986, with bucket/group walks as in Barnes 1990): targets are
-taken leaf by leaf (the Morton-ordered leaves of ``sphsim.physics.tree``); one interaction
-list is built per target leaf and evaluated for all its particles. A node is accepted as
-a multipole if
+Tree walk (Barnes & Hut 1986, with group walks as in Barnes 1990): targets are taken in
+groups of Morton-consecutive leaves holding <= ``TUNE['group']`` = 32 particles in total;
+one interaction list is built per group and evaluated for all its particles (targets in
+the SIMD-friendly inner loops). A node is accepted as a multipole if
 
-    d > s l / theta + delta        and the node's box and the target leaf's box are
-                                   further apart than 2.8 max(eps_leaf, eps_node)
+    d > s l / theta + delta        and the node's box and the target group's box are
+                                   further apart than 2.8 max(eps_group, eps_node)
 
-where ``d`` is the distance from the node's centre of mass to the target leaf's bounding
-box, ``l`` the side of the node's geometric cell, ``s = 2/sqrt(3)`` in 3D, 1.25 in 2D (calibrated
-so theta = 0.7 meets rms 1e-3 / p99 6e-3 with quadrupoles) and ``delta`` the distance of
+where ``d`` is the distance from the node's centre of mass to the target group's tight
+bounding box, ``l`` the side of the node's geometric cell, ``s = 1`` in 3D (pytreegrav's
+criterion, but measured from the group box, hence 1.4-2.5x smaller errors than pytreegrav
+at equal theta), 1.25 in 2D; ``s = 2/sqrt(3)`` for single-point walks (``gravity_tree_at``)
+(theta = 0.7 meets rms 1e-3 / p99 6e-3 with quadrupoles) and ``delta`` the distance of
 the centre of mass from the cell centre (the Barnes-Hut safeguard, as in pytreegrav and
 GADGET's extra box test: a target inside or next to a node's box always opens it).
 Accepted nodes contribute (Hernquist 1987, eqs. 2-3 with traceless Q_ab =
@@ -37,6 +39,7 @@ so results are identical for any number of threads.
 from __future__ import annotations
 
 import numpy as np
+import numba
 from numba import njit, prange, get_num_threads
 
 from .tree import Tree, build_tree, check_finite, node_max, _gather
@@ -44,9 +47,14 @@ from .tree import Tree, build_tree, check_finite, node_max, _gather
 H_FACTOR = 2.8  # spline support h = 2.8 eps (Springel 2005)
 
 THETA_WARN = 1.0
-# cell size used in the opening test = OPEN_SCALE x geometric side (2/sqrt(3); calibrated
-# so that theta = 0.7 meets rms <= 1e-3, p99 <= 6e-3 with quadrupoles; docs/accuracy.md)
-OPEN_SCALE = 1.1547005383792515
+# target group size (particles per shared walk) and the largest opened node summed
+# directly instead of descended (measured at N = 1e5, docs/performance.md)
+TUNE = {"group": 32, "pp_max": 8}
+# cell size used in the opening test = OPEN_SCALE x geometric side; theta = 0.7 meets
+# rms <= 1e-3, p99 <= 6e-3 with quadrupoles (docs/accuracy.md). Group walks: 1 (the group
+# box makes the test conservative); single-point walks (gravity_tree_at): 2/sqrt(3)
+OPEN_SCALE = 1.0
+OPEN_SCALE_POINTS = 1.1547005383792515
 OPEN_SCALE_2D = 1.25  # 2D: in-plane cancellations make relative errors larger
 
 
@@ -264,17 +272,223 @@ def _interact(tx, ty, tz, teps, tid, nt, cells, nc, leafs, nl, spos, smass, seps
     return cbuf
 
 
+@njit(cache=True, error_model="numpy")
+def _walk_g(g0, g1, g2, G0, G1, G2, geps, theta, pp_max, nxt, leaf, count, bmin, bmax, com,
+            epsmax, centre, half, cells, leafs):
+    """Interaction lists of a target box [g, G]: accepted nodes (multipoles) and particle
+    nodes (leaves, or any opened node holding <= pp_max particles: summed directly)."""
+    nn = nxt.shape[0]
+    nc = 0
+    nl = 0
+    nd = 0
+    itheta = 1.0 / theta
+    while nd < nn:
+        s2 = 0.0
+        t = bmin[nd, 0] - G0
+        t = t if t > g0 - bmax[nd, 0] else g0 - bmax[nd, 0]
+        s2 += t * t if t > 0.0 else 0.0
+        t = bmin[nd, 1] - G1
+        t = t if t > g1 - bmax[nd, 1] else g1 - bmax[nd, 1]
+        s2 += t * t if t > 0.0 else 0.0
+        t = bmin[nd, 2] - G2
+        t = t if t > g2 - bmax[nd, 2] else g2 - bmax[nd, 2]
+        s2 += t * t if t > 0.0 else 0.0
+        e = geps if geps > epsmax[nd] else epsmax[nd]
+        hs = 2.8 * e
+        if s2 > 0.0 and s2 > hs * hs:
+            d2 = 0.0
+            dl2 = 0.0
+            for a in range(3):
+                c = com[nd, a]
+                lo = g0 if a == 0 else (g1 if a == 1 else g2)
+                hi = G0 if a == 0 else (G1 if a == 1 else G2)
+                if c < lo:
+                    d2 += (lo - c) * (lo - c)
+                elif c > hi:
+                    d2 += (c - hi) * (c - hi)
+                dc = c - centre[nd, a]
+                dl2 += dc * dc
+            lim = 2.0 * half[nd] * itheta + np.sqrt(dl2)
+            if d2 > lim * lim:
+                if nc >= cells.shape[0]:
+                    cells = _grow_i(cells, nc + 1)
+                cells[nc] = nd
+                nc += 1
+                nd = nxt[nd]
+                continue
+        if leaf[nd] or count[nd] <= pp_max:
+            if nl >= leafs.shape[0]:
+                leafs = _grow_i(leafs, nl + 1)
+            leafs[nl] = nd
+            nl += 1
+            nd = nxt[nd]
+        else:
+            nd += 1
+    return cells, nc, leafs, nl
+
+
+@njit(cache=True, error_model="numpy")
+def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
+                count, mass, com, quad, multipole, ax, ay, az, ph, cbuf, sbuf):
+    """Accumulate (G = 1) accelerations/potentials of nt targets from the lists.
+
+    Inner loops run over targets (independent accumulators, SIMD-friendly, branch-free):
+    cells as monopole + quadrupole; particles exactly Newtonian with pairs closer than
+    the spline support h = 2.8 max(eps_i, eps_j) (and the self pair) masked out and
+    counted, then added with the spline kernel (``_pair``) in a scalar pass only for
+    the particle nodes that have such pairs."""
+    for t in range(nt):
+        ax[t] = 0.0
+        ay[t] = 0.0
+        az[t] = 0.0
+        ph[t] = 0.0
+    if cbuf.shape[0] < nc:
+        cbuf = np.empty((max(nc, 2 * cbuf.shape[0]), 10))
+    for k in range(nc):
+        nd = cells[k]
+        cbuf[k, 0] = com[nd, 0]
+        cbuf[k, 1] = com[nd, 1]
+        cbuf[k, 2] = com[nd, 2]
+        cbuf[k, 3] = mass[nd]
+        for q in range(6):
+            cbuf[k, 4 + q] = quad[nd, q]
+    for k in range(nc):
+        cx = cbuf[k, 0]
+        cy = cbuf[k, 1]
+        cz = cbuf[k, 2]
+        m = cbuf[k, 3]
+        if multipole >= 2:
+            qxx = cbuf[k, 4]
+            qyy = cbuf[k, 5]
+            qzz = cbuf[k, 6]
+            qxy = cbuf[k, 7]
+            qxz = cbuf[k, 8]
+            qyz = cbuf[k, 9]
+            for t in range(nt):
+                dx = tx[t] - cx
+                dy = ty[t] - cy
+                dz = tz[t] - cz
+                r2 = dx * dx + dy * dy + dz * dz
+                rinv2 = 1.0 / r2
+                rinv = np.sqrt(rinv2)
+                rinv3 = rinv * rinv2
+                rinv5 = rinv3 * rinv2
+                qx = qxx * dx + qxy * dy + qxz * dz
+                qy = qxy * dx + qyy * dy + qyz * dz
+                qz = qxz * dx + qyz * dy + qzz * dz
+                xqx = dx * qx + dy * qy + dz * qz
+                f = -m * rinv3 - 2.5 * xqx * rinv5 * rinv2
+                ax[t] += f * dx + qx * rinv5
+                ay[t] += f * dy + qy * rinv5
+                az[t] += f * dz + qz * rinv5
+                ph[t] -= m * rinv + 0.5 * xqx * rinv5
+        else:
+            for t in range(nt):
+                dx = tx[t] - cx
+                dy = ty[t] - cy
+                dz = tz[t] - cz
+                r2 = dx * dx + dy * dy + dz * dz
+                rinv2 = 1.0 / r2
+                rinv = np.sqrt(rinv2)
+                f = -m * rinv * rinv2
+                ax[t] += f * dx
+                ay[t] += f * dy
+                az[t] += f * dz
+                ph[t] -= m * rinv
+    # particle nodes: pack sources contiguously
+    ns = 0
+    for k in range(nl):
+        ns += count[leafs[k]]
+    if sbuf.shape[0] < ns:
+        sbuf = np.empty((max(ns, 2 * sbuf.shape[0]), 5))
+    ns = 0
+    for k in range(nl):
+        nd = leafs[k]
+        s = start[nd]
+        for j in range(s, s + count[nd]):
+            sbuf[ns, 0] = spos[j, 0]
+            sbuf[ns, 1] = spos[j, 1]
+            sbuf[ns, 2] = spos[j, 2]
+            sbuf[ns, 3] = smass[j]
+            sbuf[ns, 4] = seps[j]
+            ns += 1
+    t0 = tid[0]
+    t1 = tid[nt - 1]
+    ns = 0
+    for k in range(nl):
+        nd = leafs[k]
+        s = start[nd]
+        e = s + count[nd]
+        nsoft = 0
+        for jj in range(ns, ns + count[nd]):
+            sx = sbuf[jj, 0]
+            sy = sbuf[jj, 1]
+            sz = sbuf[jj, 2]
+            m = sbuf[jj, 3]
+            ej = sbuf[jj, 4]
+            for t in range(nt):
+                dx = sx - tx[t]
+                dy = sy - ty[t]
+                dz = sz - tz[t]
+                r2 = dx * dx + dy * dy + dz * dz
+                ee = te[t] if te[t] > ej else ej
+                hh = 2.8 * ee
+                newt = r2 > hh * hh
+                rinv = 1.0 / np.sqrt(r2 if newt else 1.0)
+                rinv = rinv if newt else 0.0
+                fac = m * (rinv * rinv * rinv)
+                ax[t] += fac * dx
+                ay[t] += fac * dy
+                az[t] += fac * dz
+                ph[t] -= m * rinv
+                nsoft += 0 if newt else 1
+        ns += count[nd]
+        # self pairs (targets inside this node) are always masked
+        if s <= t1 and t0 < e:
+            for t in range(nt):
+                if s <= tid[t] and tid[t] < e:
+                    nsoft -= 1
+        if nsoft > 0:
+            for j in range(s, e):
+                sx = spos[j, 0]
+                sy = spos[j, 1]
+                sz = spos[j, 2]
+                m = smass[j]
+                ej = seps[j]
+                for t in range(nt):
+                    if tid[t] == j:
+                        continue
+                    dx = sx - tx[t]
+                    dy = sy - ty[t]
+                    dz = sz - tz[t]
+                    r2 = dx * dx + dy * dy + dz * dz
+                    ee = te[t] if te[t] > ej else ej
+                    hh = 2.8 * ee
+                    if r2 > hh * hh:
+                        continue
+                    fac, w = _pair(r2, hh)
+                    ax[t] += m * fac * dx
+                    ay[t] += m * fac * dy
+                    az[t] += m * fac * dz
+                    ph[t] += m * w
+    return cbuf, sbuf
+
+
 @njit(cache=True)
-def _tree_chunk(c, nchunk, acc, pot, spos, smass, seps, active_s, start, count, nxt, leaf,
-                leaves, bmin, bmax, centre, half, mass, com, quad, epsmax, theta, multipole, G):
-    """Target leaves c, c + nchunk, ... (own buffers; writes only their particles' slots)."""
-    ngroups = leaves.shape[0]
+def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
+                leaf, bmin, bmax, centre, half, mass, com, quad, epsmax, theta, multipole, G,
+                pp_max):
+    """Target groups c, c + nchunk, ... (own buffers; writes only their particles' slots).
+    A group is a run of Morton-consecutive particles gof[g]:gof[g+1]; its box is the tight
+    box of all its particles."""
+    ngroups = gof.shape[0] - 1
     cells = np.empty(1024, dtype=np.int64)
     leafs = np.empty(256, dtype=np.int64)
     cbuf = np.empty((1024, 10))
+    sbuf = np.empty((2048, 5))
     cap = 16
     for g in range(c, ngroups, nchunk):
-        cap = max(cap, count[leaves[g]])
+        cap = max(cap, gof[g + 1] - gof[g])
     tx = np.empty(cap)
     ty = np.empty(cap)
     tz = np.empty(cap)
@@ -285,24 +499,42 @@ def _tree_chunk(c, nchunk, acc, pot, spos, smass, seps, active_s, start, count, 
     az = np.empty(cap)
     ph = np.empty(cap)
     for g in range(c, ngroups, nchunk):
-        L = leaves[g]
-        s = start[L]
         nt = 0
-        for i in range(s, s + count[L]):
+        g0 = np.inf
+        g1 = np.inf
+        g2 = np.inf
+        G0 = -np.inf
+        G1 = -np.inf
+        G2 = -np.inf
+        geps = 0.0
+        for i in range(gof[g], gof[g + 1]):
+            # group box and eps over all its particles (so the interaction list, hence
+            # every active particle's result, does not depend on which others are active)
+            x = spos[i, 0]
+            y = spos[i, 1]
+            z = spos[i, 2]
+            g0 = min(g0, x)
+            g1 = min(g1, y)
+            g2 = min(g2, z)
+            G0 = max(G0, x)
+            G1 = max(G1, y)
+            G2 = max(G2, z)
+            geps = max(geps, seps[i])
             if active_s[i]:
-                tx[nt] = spos[i, 0]
-                ty[nt] = spos[i, 1]
-                tz[nt] = spos[i, 2]
+                tx[nt] = x
+                ty[nt] = y
+                tz[nt] = z
                 te[nt] = seps[i]
                 tid[nt] = i
                 nt += 1
         if nt == 0:
             continue
-        cells, nc, leafs, nl = _walk(bmin[L, 0], bmin[L, 1], bmin[L, 2], bmax[L, 0],
-                                     bmax[L, 1], bmax[L, 2], epsmax[L], L, theta, nxt,
-                                     leaf, bmin, bmax, com, epsmax, centre, half, cells, leafs)
-        cbuf = _interact(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps,
-                         start, count, mass, com, quad, multipole, ax, ay, az, ph, cbuf)
+        cells, nc, leafs, nl = _walk_g(g0, g1, g2, G0, G1, G2, geps, theta, pp_max, nxt,
+                                       leaf, count, bmin, bmax, com, epsmax, centre, half,
+                                       cells, leafs)
+        cbuf, sbuf = _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass,
+                                 seps, start, count, mass, com, quad, multipole, ax, ay, az,
+                                 ph, cbuf, sbuf)
         for t in range(nt):
             i = tid[t]
             acc[i, 0] = G * ax[t]
@@ -311,17 +543,38 @@ def _tree_chunk(c, nchunk, acc, pot, spos, smass, seps, active_s, start, count, 
             pot[i] = G * ph[t]
 
 
+@njit(cache=True)
+def _target_groups(start, count, leaves, gmax):
+    """Runs of consecutive leaves holding <= gmax particles in total (a bigger leaf is a
+    group of its own); returns particle offsets (ngroups + 1)."""
+    nl = leaves.shape[0]
+    gof = np.empty(nl + 1, dtype=np.int64)
+    ng = 0
+    gof[0] = 0
+    cur = 0
+    for k in range(nl):
+        c = count[leaves[k]]
+        if cur > 0 and cur + c > gmax:
+            ng += 1
+            gof[ng] = start[leaves[k]]
+            cur = 0
+        cur += c
+    ng += 1
+    gof[ng] = start[leaves[nl - 1]] + count[leaves[nl - 1]]
+    return gof[: ng + 1].copy()
+
+
 @njit(cache=True, parallel=True)
-def _tree_self(spos, smass, seps, active_s, start, count, nxt, leaf, leaves, bmin, bmax,
-               centre, half, mass, com, quad, epsmax, theta, multipole, G, nthreads):
+def _tree_self(gof, spos, smass, seps, active_s, start, count, nxt, leaf, bmin, bmax,
+               centre, half, mass, com, quad, epsmax, theta, multipole, G, nthreads, pp_max):
     n = spos.shape[0]
     acc = np.zeros((n, 3))
     pot = np.zeros(n)
-    nchunk = min(leaves.shape[0], 16 * nthreads)
+    nchunk = min(gof.shape[0] - 1, 32 * nthreads)
     for c in prange(nchunk):
-        _tree_chunk(c, nchunk, acc, pot, spos, smass, seps, active_s, start, count, nxt, leaf,
-                    leaves, bmin, bmax, centre, half, mass, com, quad, epsmax, theta,
-                    multipole, G)
+        _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
+                    leaf, bmin, bmax, centre, half, mass, com, quad, epsmax, theta,
+                    multipole, G, pp_max)
     return acc, pot
 
 
@@ -443,10 +696,16 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
             raise ValueError(f"active must be a boolean mask of length {n}")
         act_s = _gather(a, tree.order)
     theta = float(theta) / (OPEN_SCALE if tree.ndim == 3 else OPEN_SCALE_2D)
-    acc_s, pot_s = _tree_self(tree.spos, tree.smass, seps, act_s, tree.start, tree.count,
-                              tree.next, tree.leaf, tree.leaves, tree.bmin, tree.bmax,
-                              tree.centre, tree.half, tree.mass, tree.com, tree.quad, epsmax, float(theta),
-                              int(multipole), float(G), int(get_num_threads()))
+    gof = _target_groups(tree.start, tree.count, tree.leaves, int(TUNE["group"]))
+    old = numba.set_parallel_chunksize(1)  # dynamic scheduling: threads stay balanced
+    try:
+        acc_s, pot_s = _tree_self(gof, tree.spos, tree.smass, seps, act_s, tree.start,
+                                  tree.count, tree.next, tree.leaf, tree.bmin, tree.bmax,
+                                  tree.centre, tree.half, tree.mass, tree.com, tree.quad,
+                                  epsmax, float(theta), int(multipole), float(G),
+                                  int(get_num_threads()), int(TUNE["pp_max"]))
+    finally:
+        numba.set_parallel_chunksize(old)
     return _scatter_back(acc_s, pot_s, tree.order)
 
 
@@ -462,7 +721,7 @@ def gravity_tree_at(tree: Tree, pos, mass, eps, points, eps_points, G: float, th
     epsmax = node_max(tree, seps)
     if pts.shape[0] == 0:
         return np.zeros((0, 3)), np.zeros(0)
-    theta = float(theta) / (OPEN_SCALE if tree.ndim == 3 else OPEN_SCALE_2D)
+    theta = float(theta) / (OPEN_SCALE_POINTS if tree.ndim == 3 else OPEN_SCALE_2D)
     return _tree_points(pts, pe, tree.spos, tree.smass, seps, tree.start, tree.count,
                         tree.next, tree.leaf, tree.bmin, tree.bmax, tree.centre, tree.half,
                         tree.mass, tree.com,
