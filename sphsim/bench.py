@@ -52,19 +52,80 @@ def _errors(a, ad):
 
 
 def _time(fn, min_total=1.0, max_rep=5):
-    fn()  # warm-up (JIT compile / caches)
-    best = np.inf
+    """Median wall time of repeated calls after one warm-up call (JIT compile / caches)."""
+    fn()
+    times = []
     total = 0.0
-    rep = 0
     out = None
-    while rep < max_rep and (rep == 0 or total < min_total):
+    while len(times) < max_rep and (not times or total < min_total or len(times) < 3):
         t0 = time.perf_counter()
         out = fn()
         dt = time.perf_counter() - t0
-        best = min(best, dt)
+        times.append(dt)
         total += dt
-        rep += 1
-    return best, out
+    return float(np.median(times)), out
+
+
+def machine_info() -> dict:
+    """CPU model (lscpu / /proc/cpuinfo), core count and the 1-min load average."""
+    import os
+    model = "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    return {"cpu": model, "cores": os.cpu_count(), "load_avg_1min": load}
+
+
+def bench_neighbours(n: int, ndim: int = 3, periodic: bool = False, n_neighbours: float = 57.0,
+                     seed: int = 0) -> dict:
+    """Neighbour queries on a uniform random box (side 1) of n particles with support radii
+    H for ``n_neighbours`` mean neighbours (+-10%): ``neighbours_gather`` at radius 1.2 H
+    (as the density solver uses) and ``neighbours_symmetric`` (hydro), the grouped walks
+    against the per-particle reference walks kept in ``sphsim.physics.tree`` (same lists).
+    Median wall seconds; also process CPU seconds (robust on a loaded machine)."""
+    from sphsim.physics import tree as T
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0.0, 1.0, (n, 3))
+    if ndim == 2:
+        pos[:, 2] = 0.0
+    vol = 4.0 / 3.0 * np.pi if ndim == 3 else np.pi
+    h = (n_neighbours / (vol * n)) ** (1.0 / ndim) * rng.uniform(0.9, 1.1, n)
+    box = np.array([1.0, 1.0, 1.0 if ndim == 3 else 0.0]) if periodic else np.zeros(3)
+    tree = T.build_tree(pos, np.ones(n), ndim)
+    r = 1.2 * h
+
+    def old_gather():
+        return T._gather_all(tree.spos, tree.order, tree.next, tree.leaf, tree.start,
+                             tree.count, tree.bmin, tree.bmax, box, pos, r)
+
+    def old_sym():
+        T.tree_set_hmax(tree, h)
+        return T._sym_all(tree.spos, tree.sh, tree.hmax, tree.order, tree.next, tree.leaf,
+                          tree.start, tree.count, tree.bmin, tree.bmax, box)
+
+    fns = {"gather_old": old_gather, "gather": lambda: T.neighbours_gather(tree, pos, pos, r, box),
+           "symmetric_old": old_sym, "symmetric": lambda: T.neighbours_symmetric(tree, pos, h, box)}
+    out = {"n": n, "ndim": ndim, "periodic": periodic}
+    res = {}
+    for k, fn in fns.items():
+        c0 = time.process_time()
+        secs, res[k] = _time(fn, min_total=0.0, max_rep=3)
+        out[k + "_s"] = secs
+        out[k + "_cpu_s"] = (time.process_time() - c0) / 4.0  # warm-up + 3 timed calls
+    for k in ("gather", "symmetric"):
+        a, b = res[k], res[k + "_old"]
+        out[k + "_same_as_old"] = bool(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]))
+        out[k + "_mean_neighbours"] = float(a[0][-1] / n)
+    return out
 
 
 def bench_gravity(n: int, theta: float, dist: str = "plummer", compare=None,
