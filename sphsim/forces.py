@@ -171,9 +171,11 @@ class ForceCalculator:
             from sphsim.physics import density, hydro
             from sphsim.physics import tree as T
             t0 = _t.perf_counter()
+            act = self._gactive
             h, rho, omega, nn = density.compute_density(
                 tree, gas.pos, gas.mass, gas.h, self.ndim, self.kid, float(self.hcfg["n_neighbours"]), self.box,
-                adaptive=self.hcfg["smoothing"] == "adaptive", tol=float(self.hcfg["h_tolerance"]))
+                adaptive=self.hcfg["smoothing"] == "adaptive", tol=float(self.hcfg["h_tolerance"]),
+                **({} if act is None else dict(active=act, rho=gas.rho, omega=gas.omega)))
             gas.h, gas.rho, gas.omega = h, rho, omega
             T.tree_set_hmax(tree, gas.h)
             self.stats.add("density", _t.perf_counter() - t0)
@@ -186,7 +188,8 @@ class ForceCalculator:
             a_h, dudt, vsig, divv, curlv = hydro.hydro_forces(
                 tree, gas.pos, vel, gas.mass, gas.h, gas.rho, gas.P, gas.cs, gas.omega, gas.alpha,
                 self.ndim, self.kid, self.box, visc_form=0 if v["form"] == "signal" else 1, beta=float(v["beta"]),
-                balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u)
+                balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u,
+                **({} if act is None else dict(active=act)))
             acc += a_h
             gas.dudt = dudt if e["type"] == "adiabatic" else np.zeros(n)
             gas.vsig, gas.divv = vsig, divv
@@ -231,7 +234,8 @@ class ForceCalculator:
     _gactive = None
 
     def _compute_active(self, gas, sinks, vel, u, active):
-        """Forces for the active subset: computed on a scratch copy, merged into ``gas``."""
+        """Forces for the active subset (density, hydro and the gravity walk run for the active
+        particles only, against all particles); results are merged into ``gas``."""
         scratch = gas.copy()
         self._gactive = active
         try:

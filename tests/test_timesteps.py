@@ -64,5 +64,5 @@ def test_individual_steps_save_updates_on_condensed_cloud(tmp_path, cli):
     g = read_diagnostics(str(tmp_path / "g/diagnostics.csv"))
     i = read_diagnostics(str(tmp_path / "i/diagnostics.csv"))
     assert i["max_rung"].max() >= 2                      # a real hierarchy was used
-    assert i["n_active"][1:].sum() < 0.7 * g["n_active"][1:].sum()
+    assert i["n_active"][1:].sum() < 0.9 * g["n_active"][1:].sum()   # Evrard before t = 0.8: dt range ~ 2-4x
     assert i["energy_error"][-1] < 1e-2
