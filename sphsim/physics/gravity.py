@@ -13,7 +13,8 @@ Coincident particles (r = 0) exert no force on each other; with eps = 0 their (i
 mutual potential is skipped.
 
 Tree walk (Barnes & Hut 1986, with group walks as in Barnes 1990): targets are taken in
-groups of Morton-consecutive leaves holding <= ``TUNE['group']`` = 32 particles in total;
+groups of Morton-consecutive leaves holding <= ``TUNE['group']`` = 32 particles in total
+(<= N / 256 for small N; single leaves below N = 512);
 one interaction list is built per group and evaluated for all its particles (targets in
 the SIMD-friendly inner loops). A node is accepted as a multipole if
 
@@ -696,7 +697,10 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
             raise ValueError(f"active must be a boolean mask of length {n}")
         act_s = _gather(a, tree.order)
     theta = float(theta) / (OPEN_SCALE if tree.ndim == 3 else OPEN_SCALE_2D)
-    gof = _target_groups(tree.start, tree.count, tree.leaves, int(TUNE["group"]))
+    # small N: a 32-particle group would be a sizeable part of the system (over-conservative
+    # opening, no gain); groups shrink to single leaves below N ~ 256 x 2
+    gmax = max(1, min(int(TUNE["group"]), n // 256))
+    gof = _target_groups(tree.start, tree.count, tree.leaves, gmax)
     old = numba.set_parallel_chunksize(1)  # dynamic scheduling: threads stay balanced
     try:
         acc_s, pot_s = _tree_self(gof, tree.spos, tree.smass, seps, act_s, tree.start,
