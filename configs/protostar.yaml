@@ -8,7 +8,7 @@ scenario: protostar              # generator sphsim/scenarios/protostar.py
 dimensions: 3                    # 3D (octree)
 units: {length: au, mass: msun, time: yr}   # G = 39.48 au^3 / (msun yr^2)
 initial_conditions:
-  n_particles: 6000              # gas particles
+  n_particles: 4000              # gas particles (the demo: ~4 min on 2 busy cores; hires: 1e5)
   seed: 1                        # same seed -> bitwise identical run
   mass: 1.0                      # cloud mass [msun]
   radius: 1000.0                 # cloud radius [au]
@@ -52,7 +52,7 @@ physics:
 integrator:
   courant: 0.3                   # dt <= 0.3 h / v_signal
   eta_accel: 0.05                # dt <= sqrt(0.05 h / |a|)
-  timesteps: global              # one step for all particles (individual: block steps)
+  timesteps: individual          # power-of-two block steps: 2x fewer updates once the sink forms
 time:
   t_end: 12000.0                 # ~ 2.1 t_ff [yr]: collapse, sink, disk assembled
 output:
