@@ -322,13 +322,7 @@ class Simulation:
         self.updates += g.n
         t_int += _time.perf_counter() - t1
         self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + t_int
-        if self.sink_model is not None:
-            t1 = _time.perf_counter()
-            self.gas, self.sinks, self.next_id, changed = self.sink_model.apply(
-                self.gas, self.sinks, self.next_id, self.forces, self.box)
-            self.phase_seconds["sinks"] = self.phase_seconds.get("sinks", 0.0) + _time.perf_counter() - t1
-            if changed:
-                self.compute_forces()
+        self._apply_sinks()
 
     # ------------------------------------------------------------------ individual steps
     def do_block(self, block_dt: float) -> None:
@@ -430,13 +424,18 @@ class Simulation:
         self.dt_last = block_dt
         self.updates += upd
         self._block_info = (upd, nsub, int(rung.max()) if g.n else 0)
-        if self.sink_model is not None:
-            t1 = _time.perf_counter()
-            self.gas, self.sinks, self.next_id, changed = self.sink_model.apply(
-                self.gas, self.sinks, self.next_id, self.forces, self.box)
-            self.phase_seconds["sinks"] = self.phase_seconds.get("sinks", 0.0) + _time.perf_counter() - t1
-            if changed:
-                self.compute_forces()
+        self._apply_sinks()
+
+    def _apply_sinks(self) -> None:
+        """Sink creation/accretion at a synchronised time; forces again if anything changed."""
+        if self.sink_model is None:
+            return
+        t1 = _time.perf_counter()
+        self.gas, self.sinks, self.next_id, changed = self.sink_model.apply(
+            self.gas, self.sinks, self.next_id, self.forces, self.box)
+        self.phase_seconds["sinks"] = self.phase_seconds.get("sinks", 0.0) + _time.perf_counter() - t1
+        if changed:
+            self.compute_forces()
 
     def _limit(self, rung, query):
         """Apply the Saitoh & Makino limiter to particles ``query`` using the current tree."""
