@@ -66,3 +66,28 @@ def test_individual_steps_save_updates_on_condensed_cloud(tmp_path, cli):
     assert i["max_rung"].max() >= 2                      # a real hierarchy was used
     assert i["n_active"][1:].sum() < 0.9 * g["n_active"][1:].sum()   # Evrard before t = 0.8: dt range ~ 2-4x
     assert i["energy_error"][-1] < 1e-2
+
+
+def test_sedov_keeps_accuracy_with_individual_steps(tmp_path):
+    """A point blast is the case block steps are for (hot centre, cold ambient gas): the
+    individual-step run keeps the Sedov-Taylor shock radius and energy conservation of the
+    global run with far fewer particle updates (measured: 4.8x fewer at N = 4000)."""
+    import sys
+    sys.path.insert(0, __import__("os").path.dirname(__file__))
+    from test_validation_hydro import _check_sedov, _run
+    out = {}
+    for mode in ("global", "individual"):
+        d = tmp_path / mode
+        d.mkdir()
+        snaps = _run("sedov.yaml", d, "initial_conditions.n_particles=4000", "time.t_end=0.03",
+                     "output.snapshot_dt=0.015", f"integrator.timesteps={mode}")
+        res = _check_sedov(snaps, 0.1, 0.01)
+        diag = sorted(d.rglob("diagnostics.csv"))[0]
+        out[mode] = (res, read_diagnostics(str(diag))["n_active"][1:].sum())
+    res_i, upd_i = out["individual"]
+    res_g, upd_g = out["global"]
+    assert len(res_i) >= 2
+    for (t, rs, rex, de), (_, rs_g, _, _) in zip(res_i, res_g):
+        assert abs(rs / rex - 1) < 0.12 and de < 1e-3
+        assert abs(rs / rs_g - 1) < 0.02
+    assert upd_i < 0.5 * upd_g
