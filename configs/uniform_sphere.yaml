@@ -10,7 +10,7 @@ initial_conditions:
   mass: 1.0                      # total mass
   radius: 1.0                    # radius
   internal_energy: 0.0           # cold: free fall
-  placement: close_packed        # lattice: no Poisson noise to seed fragmentation
+  placement: shells              # concentric Fibonacci shells: the surface falls with the rest
 physics:
   gravity:
     enabled: true                # self-gravity

@@ -232,7 +232,7 @@ def _radii(pos, m):
 FF_FRACS = (0.05, 0.2, 0.5, 0.9, 0.99, 1.0)
 
 
-def _freefall(tmp_path, n, t_end):
+def _freefall(tmp_path, n, t_end, extra=()):
     """Relative errors of the 5, 20, 50, 100 % Lagrangian radii at t_end against (a) the
     uniform-sphere free fall (t_ff = 1.1107 for every shell) and (b) the free fall of each
     particle under its own initial radial force (what the surface layer of a lattice sphere
@@ -242,7 +242,7 @@ def _freefall(tmp_path, n, t_end):
     from sphsim.simulation import Simulation
     cfg = load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "uniform_sphere.yaml"), [
         f"initial_conditions.n_particles={n}", f"time.t_end={t_end}", f"output.snapshot_dt={t_end}",
-        "output.checkpoint_wall_s=1e9"])
+        "output.checkpoint_wall_s=1e9", *extra])
     assert not cfg["physics"]["hydro"]["enabled"]
     sim = Simulation(cfg, str(tmp_path / "ff"), progress=False, log_stdout=False)
     fr = FF_FRACS
@@ -274,19 +274,25 @@ def test_freefall_factor():
 
 
 def test_freefall_collapse_fast(tmp_path):
-    """2000 particles to t = 0.8 (radii shrink to ~0.63): 5, 20, 50 % Lagrangian radii
-    within 1% of the uniform free fall (measured <= 0.32%), and 5, 20, 50, 90, 99, 100 %
-    within 1% of the per-particle free fall (measured <= 0.26%)."""
+    """2000 particles on concentric shells (configs/uniform_sphere.yaml) to t = 0.8 (radii
+    shrink to ~0.63): the 5 ... 100 % Lagrangian radii within 1% of the uniform free fall
+    (measured <= 0.81%, at 5%) and within 0.2% of the per-particle free fall (measured
+    <= 0.05%). The same run from a close-packed lattice ball lags at the surface (100%:
+    +4.5%, from the tangent lattice planes, see placement.shells_ball) while following
+    each particle's own initial force (<= 0.3%): the solver is right, the ICs differ."""
     eu, es = _freefall(tmp_path, 2000, 0.8)
-    assert np.all(np.abs(eu[:3]) < 0.01) and np.all(np.abs(es) < 0.01), (eu, es)
+    assert np.all(np.abs(eu) < 0.01) and np.all(np.abs(es) < 0.002), (eu, es)
+    eu, es = _freefall(tmp_path / "lat", 2000, 0.8, ["initial_conditions.placement=close_packed"])
+    assert eu[-1] > 0.03 and np.all(np.abs(es) < 0.01), (eu, es)
 
 
 @pytest.mark.slow
 def test_freefall_collapse_30k(tmp_path):
-    """Issue 3: 3e4 particles, t = 1.0 (radii ~0.35 of their start): 5, 20, 50 % Lagrangian
-    radii within 2% of the analytic uniform free fall (t_ff = 1.1107), and 5 ... 100 %
-    within 2% of the free fall of each particle under its initial radial force (the outer
-    10% of a lattice sphere feels up to 4% less than M(<r)/r^2, so its uniform-sphere
-    prediction is off by 7% at 100% / t = 1.0 -- a property of the ICs, not the solver)."""
+    """Issue 3: 3e4 particles on concentric shells, t = 1.0 (0.9 t_ff; radii ~0.35 of their
+    start): 5, 20, 50, 90, 99, 100 % Lagrangian radii within 2% of the analytic uniform free
+    fall (t_ff = 1.1107) -- measured +1.78, -0.06, -0.10, -0.02, +0.09, +0.55 % (seed 1;
+    +1.63 % at 5% with seed 2) -- and within 1% of each particle's free fall under its own
+    initial force (measured <= 0.53%). The 5% radius is the least accurate: it falls inside
+    a shell whose particles, equal in radius at t = 0, spread by a few per cent by t = 1."""
     eu, es = _freefall(tmp_path, 30000, 1.0)
-    assert np.all(np.abs(eu[:3]) < 0.02) and np.all(np.abs(es) < 0.02), (eu, es)
+    assert np.all(np.abs(eu) < 0.02) and np.all(np.abs(es) < 0.01), (eu, es)

@@ -263,19 +263,46 @@ def test_kelvin_helmholtz_set_up():
         make("kelvin_helmholtz", 3)
 
 
-@pytest.mark.parametrize("placement", ["cubic", "close_packed", "fcc", "random", "glass"])
+@pytest.mark.parametrize("placement", ["cubic", "close_packed", "fcc", "random", "glass", "shells"])
 def test_ball_placement_and_h_guess(placement):
     n = 3000
     x = pl.ball(n, 3, placement, np.random.default_rng(2), 2.0)
     assert x.shape == (n, 3)
     r = np.linalg.norm(x, axis=1)
     assert r.max() < 2.0 * 1.05
-    # uniform: half the mass inside 2 * 0.5^(1/3)
-    assert np.median(r) == pytest.approx(2.0 * 0.5 ** (1 / 3), rel=0.02)
+    # uniform: <(r/R)^3> = 1/2 (also for the shells, whose median is one shell's radius)
+    assert np.mean((r / 2.0) ** 3) == pytest.approx(0.5, rel=0.02)
     h = pl.smoothing_guess(x, 50, 3)
     expect = 2.0 * (50 / n) ** (1 / 3)
     inner = r < 1.0
     assert np.median(h[inner]) == pytest.approx(expect, rel=0.1)
+
+
+def test_shells_feel_the_uniform_sphere_force():
+    """Concentric Fibonacci shells: every shell's mean radial force by direct summation is
+    G M r / R^3 (the uniform sphere) to 2e-4 (shells >= 3), within 1.5% for the 4-point
+    innermost shell; the own-shell pull tends to half the shell (shell theorem); a
+    close-packed ball's outer layer feels > 2% less (the reason for the shells)."""
+    from sphsim.physics.gravity import gravity_direct
+    n = 8000
+    for m in (1000, 3000):
+        assert pl._own_shell_pull(m) == pytest.approx(0.5 * m, rel=0.05)
+        assert pl._own_shell_pull(m) < 0.5 * m
+    x = pl.shells_ball(n, np.random.default_rng(3), 1.0)
+    assert x.shape == (n, 3)
+    r = np.linalg.norm(x, axis=1)
+    a, _ = gravity_direct(x, np.full(n, 1.0 / n), 1e-4, 1.0)
+    ratio = -np.sum(a * x, axis=1) / r ** 2  # a_r / (G M r / R^3)
+    radii = np.unique(np.round(r, 9))
+    means = np.array([ratio[np.abs(r - rk) < 1e-8].mean() for rk in radii])
+    assert abs(means[0] - 1.0) < 0.015 and np.all(np.abs(means[2:] - 1.0) < 2e-4), means
+    xl = pl.ball(n, 3, "close_packed", np.random.default_rng(3), 1.0)
+    rl = np.linalg.norm(xl, axis=1)
+    al, _ = gravity_direct(xl, np.full(n, 1.0 / n), 1e-4, 1.0)
+    outer = rl > np.quantile(rl, 0.99)
+    assert np.mean(-np.sum(al * xl, axis=1)[outer] / rl[outer] ** 2) < 0.98
+    with pytest.raises(ValueError, match="3D"):
+        pl.ball(100, 2, "shells", np.random.default_rng(0))
 
 
 def test_glass_is_quieter_than_random():

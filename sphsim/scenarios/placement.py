@@ -329,15 +329,103 @@ def _ball_volume(ndim: int) -> float:
     return 4.0 / 3.0 * math.pi if ndim == 3 else math.pi
 
 
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """n nearly equal-area points on the unit sphere (golden-angle spiral; Gonzalez 2010)."""
+    k = np.arange(n, dtype=np.float64) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
+    s = np.sqrt(np.maximum(1.0 - z * z, 0.0))
+    return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=1)
+
+
+def _own_shell_pull(m: int, m_direct: int = 3000) -> float:
+    """Radial pull of a Fibonacci shell of m points on one of its own points, in units of
+    G (one point's mass) / R^2, averaged over the points:  S = <sum_j 1 / (4 sin(psi_ij / 2))>
+    (psi_ij the angle between points i and j).  A smooth shell gives m / 2 (half its
+    mass); a discrete one a little less, S ~ m / 2 - c sqrt(m), because the point's own
+    cell is empty.  Direct sum for m <= m_direct, else the fitted c from m_direct."""
+    if m <= 1:
+        return 0.0
+    mm = min(m, m_direct)
+    p = fibonacci_sphere(mm)
+    tot = 0.0
+    for a in range(0, mm, 500):  # chunks of rows (memory), not a loop over particles
+        blk = p[a:a + 500]
+        d2 = np.sum((blk[:, None, :] - p[None, :, :]) ** 2, axis=2)  # chord^2 = 4 sin^2(psi/2)
+        rows = np.arange(blk.shape[0])
+        d2[rows, a + rows] = np.inf  # no self pair
+        tot += float(np.sum(0.5 / np.sqrt(d2)))  # 1 / (4 sin(psi/2)) = 1 / (2 chord)
+    S = tot / mm
+    if m == mm:
+        return S
+    c = (0.5 * mm - S) / math.sqrt(mm)
+    return 0.5 * m - c * math.sqrt(m)
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    a, b, c, d = q / np.linalg.norm(q)
+    return np.array([[a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
+                     [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
+                     [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d]])
+
+
+def shells_ball(n: int, rng: np.random.Generator, radius: float = 1.0) -> np.ndarray:
+    """Exactly n points of a uniform ball on concentric spherical shells (3D).
+
+    Shells are about one mean spacing d = R (4 pi / 3 n)^(1/3) apart; shell k holds the
+    n_k points of the slab [(k-1) d', k d'] (largest remainders, so sum n_k = n), placed as
+    a Fibonacci sphere under a random rotation (seeded), at the radius where the mass
+    inside it plus half of its own mass is the uniform-sphere value:
+
+        r_k = R ((N_<k + n_k / 2) / n)^(1/3).
+
+    A point on a thin shell feels half the shell's own mass (shell theorem), so every
+    particle feels G M(<r) / r^2 with M(<r) = M (r/R)^3 to within the shells' graininess:
+    the whole ball, surface included, falls together in a cold collapse.  A lattice ball
+    does not: its surface particles sit on nearly tangent lattice planes that pull them
+    only sideways, a deficit ~ 0.75 d / R (4% at n = 3e4) that makes the outer radii lag.
+    """
+    if n <= 0:
+        return np.zeros((0, 3))
+    d = (4.0 * math.pi / (3.0 * n)) ** (1.0 / 3.0)
+    K = max(1, int(round(1.0 / d)))
+    edges = np.linspace(0.0, 1.0, K + 1) ** 3 * n
+    ideal = np.diff(edges)
+    nk = np.floor(ideal).astype(np.int64)
+    short = n - int(nk.sum())
+    if short > 0:
+        nk[np.argsort(-(ideal - nk), kind="stable")[:short]] += 1
+    out = np.empty((n, 3))
+    below = 0
+    o = 0
+    for k in range(K):  # a loop over shells (~ n^(1/3) of them), not particles
+        m = int(nk[k])
+        if m == 0:
+            continue
+        rk = radius * ((below + _own_shell_pull(m)) / n) ** (1.0 / 3.0)
+        pts = fibonacci_sphere(m) @ _random_rotation(rng).T if m > 1 else rng.normal(size=(1, 3))
+        pts /= np.linalg.norm(pts, axis=1)[:, None]
+        out[o:o + m] = rk * pts
+        o += m
+        below += m
+    return out
+
+
 def ball(n: int, ndim: int, placement: str, rng: np.random.Generator, radius: float = 1.0) -> np.ndarray:
     """Exactly n points filling the ball (disc) of ``radius`` uniformly.
 
+    ``shells``: concentric Fibonacci shells (see :func:`shells_ball`), 3D only.
     Lattice and glass: a block of the pattern with number density n / V_ball is cut to the
     n points closest to the centre (ties broken by a fixed order), so the outline is a
     sphere to within a spacing.
     """
     if placement == "random":
         return random_ball(n, ndim, rng, radius)
+    if placement == "shells":
+        if ndim != 3:
+            raise ValueError("placement 'shells' is 3D only (the shell theorem): use close_packed in 2D")
+        return shells_ball(n, rng, radius)
     if placement not in PLACEMENTS:
         raise ValueError(f"unknown placement '{placement}': choose one of {', '.join(PLACEMENTS)}")
     # block of side 2.3 R holds (2.3^d / V_ball) n points at the ball's density

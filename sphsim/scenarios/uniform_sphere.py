@@ -20,8 +20,9 @@ class Params(ScenarioParams):
     mass: float = Field(1.0, gt=0, description="total mass")
     radius: float = Field(1.0, gt=0, description="sphere radius")
     internal_energy: float = Field(0.05, ge=0, description="specific internal energy of every particle")
-    placement: Literal["cubic", "lattice", "close_packed", "fcc", "random", "glass"] = Field(
-        "random", description="particle placement (see sphsim.scenarios.placement)")
+    placement: Literal["cubic", "lattice", "close_packed", "fcc", "random", "glass", "shells"] = Field(
+        "random", description="particle placement (see sphsim.scenarios.placement); shells: "
+        "concentric Fibonacci shells, the free-fall test's choice (3D)")
 
 
 def uniform_ball(n: int, ndim: int, rng: np.random.Generator) -> np.ndarray:
