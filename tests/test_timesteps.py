@@ -91,3 +91,26 @@ def test_sedov_keeps_accuracy_with_individual_steps(tmp_path):
         assert abs(rs / rex - 1) < 0.12 and de < 1e-3
         assert abs(rs / rs_g - 1) < 0.02
     assert upd_i < 0.5 * upd_g
+
+
+def test_sod_keeps_accuracy_with_individual_steps():
+    """Issue 8: the 2D Sod tube of test_sod_fast (5400 particles, 50 neighbours) run with
+    individual block steps meets the same bars as the global run: shock position within 2%,
+    plateau within 4%, left star state within 3%, L1(rho) < 0.02."""
+    import sys
+    import tempfile
+    sys.path.insert(0, __import__("os").path.dirname(__file__))
+    from test_validation_hydro import SOD_SHOCK, _run, sod_metrics
+    with tempfile.TemporaryDirectory() as d:
+        snaps = _run("sod.yaml", d, "dimensions=2", "initial_conditions.n_particles=5400",
+                     "initial_conditions.cross_section=0.24", "physics.hydro.n_neighbours=50",
+                     "output.snapshot_dt=0.2", "integrator.timesteps=individual")
+        snap = read_snapshot(snaps[-1])
+        upd = read_diagnostics(d + "/diagnostics.csv")["n_active"][1:].sum()
+    print(f"sod individual: updates {upd:.0f}")
+    assert snap.time == pytest.approx(0.2)
+    m = sod_metrics(snap)
+    assert abs(m["shock"] - SOD_SHOCK) < 0.02 * SOD_SHOCK, m
+    assert abs(m["plateau"] / m["plateau_exact"] - 1) < 0.04, m
+    assert abs(m["star_left"] / m["star_left_exact"] - 1) < 0.03, m
+    assert m["l1"] < 0.02, m
