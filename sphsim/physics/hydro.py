@@ -51,7 +51,6 @@ from numba import njit, prange
 
 from .density import _box3, min_image
 from .kernels import kernel_dshape, kernel_norm
-from .tree import _sym_walk
 
 
 @njit(parallel=True, cache=True)
@@ -196,44 +195,13 @@ def _arr(x, n, name):
     return np.ascontiguousarray(a)
 
 
-@njit(parallel=True, cache=True)
-def _sym_subset(slots, spos, sh, hmax, order, nxt, leaf, start, count, bmin, bmax, box):
-    """``tree.neighbours_symmetric`` restricted to the particles in sorted slots ``slots``:
-    row a lists all j (ascending, i included) with r_ij < max(H_i, H_j), i = order[slots[a]].
-    Same walk and criterion as the full query, so the rows are identical to its rows."""
-    m = slots.shape[0]
-    cnt = np.empty(m, dtype=np.int64)
-    dummy = np.empty(0, dtype=np.int64)
-    for a in prange(m):
-        k = slots[a]
-        cnt[a] = _sym_walk(spos[k, 0], spos[k, 1], spos[k, 2], sh[k], sh, hmax, spos, order,
-                           nxt, leaf, start, count, bmin, bmax, box, dummy, -1)
-    off = np.empty(m + 1, dtype=np.int64)
-    off[0] = 0
-    for a in range(m):
-        off[a + 1] = off[a] + cnt[a]
-    idx = np.empty(off[m], dtype=np.int64)
-    for a in prange(m):
-        k = slots[a]
-        _sym_walk(spos[k, 0], spos[k, 1], spos[k, 2], sh[k], sh, hmax, spos, order, nxt,
-                  leaf, start, count, bmin, bmax, box, idx, off[a])
-        idx[off[a]:off[a + 1]] = np.sort(idx[off[a]:off[a + 1]])
-    return off, idx
-
-
 def _symmetric_rows(tree, h, targets, boxa):
     """Symmetric neighbour rows for original particle indices ``targets`` (h = support radii).
 
     Returns ``(targets', offs, idx)`` with ``targets'`` the same particles in tree (Morton)
     order, for memory locality; row a belongs to targets'[a]."""
-    from .tree import tree_set_hmax
-    tree_set_hmax(tree, h)
-    inv = np.empty(tree.n, dtype=np.int64)
-    inv[tree.order] = np.arange(tree.n, dtype=np.int64)
-    slots = np.ascontiguousarray(np.sort(inv[targets]))
-    offs, idx = _sym_subset(slots, tree.spos, tree.sh, tree.hmax, tree.order, tree.next,
-                            tree.leaf, tree.start, tree.count, tree.bmin, tree.bmax, boxa)
-    return np.ascontiguousarray(tree.order[slots]), offs, idx
+    from .tree import neighbours_symmetric_subset
+    return neighbours_symmetric_subset(tree, h, targets, boxa)
 
 
 def _active_index(active, n, name="active"):

@@ -1078,3 +1078,32 @@ def neighbours_symmetric(tree: Tree, pos, h, box=None):
     boxa = _box_arr(box)
     gof = _query_groups(tree.spos, tree.sh, GROUP_MAX)
     return _nb_run(tree, gof, tree.spos, tree.sh, tree.order, True, tree.hmax, boxa, tree.n, "sym")
+
+
+def neighbours_symmetric_subset(tree: Tree, h, targets, box=None):
+    """``neighbours_symmetric`` rows for the particles ``targets`` (original indices) only.
+
+    Returns ``(rows, offsets, idx)``: ``rows`` = the same particles in tree (Morton) order,
+    row a (idx ascending, i included) lists every j with r_ij < max(h_i, h_j) for
+    particle rows[a].  The same grouped walk as the full query, run over the subset's
+    groups only, so the cost scales with the subset (individual time steps) and each row
+    equals the full query's row for that particle.
+    """
+    h = np.asarray(h, dtype=np.float64)
+    check_finite("h", np.broadcast_to(h, (tree.n,)))
+    tree_set_hmax(tree, h)
+    boxa = _box_arr(box)
+    inv = np.empty(tree.n, dtype=np.int64)
+    inv[tree.order] = np.arange(tree.n, dtype=np.int64)
+    slots = np.ascontiguousarray(np.sort(inv[np.asarray(targets, dtype=np.int64)]))
+    m = slots.shape[0]
+    rows = np.ascontiguousarray(tree.order[slots])
+    if m == 0:
+        return rows, np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    qs = np.ascontiguousarray(tree.spos[slots])
+    rs = np.ascontiguousarray(tree.sh[slots])
+    gof = _query_groups(qs, rs, GROUP_MAX)
+    off, idx = _nb_run(tree, gof, qs, rs, np.arange(m, dtype=np.int64), True, tree.hmax, boxa,
+                       m, "sym")
+    return rows, off, idx
+
