@@ -7,7 +7,8 @@ Prints: time, gas/sink counts and masses; for the gas denser than RHO (default: 
 initial mean density) around the most massive sink (or the densest particle): the axis
 ratio c/a of its inertia tensor, rms z / rms R about its angular-momentum axis, and the
 mass-weighted mean v_phi / v_kepler with v_kepler = sqrt(G (M_sink + M(<r)) / r);
-the number of sinks and whether sink pairs are gravitationally bound; the number of
+the number of sinks and whether sink pairs are gravitationally bound (bare sinks, and as
+fragments: each sink with the gas within a quarter of the pair separation); the number of
 density peaks (particles that are the densest within 4 smoothing lengths, above RHO).
 """
 from __future__ import annotations
@@ -72,6 +73,33 @@ def metrics(path, rho_min=None):
                 e = 0.5 * mu * np.sum((k.vel[a] - k.vel[b]) ** 2) - G * k.mass[a] * k.mass[b] / r
                 bound += e < 0
         out["bound_sink_pairs"] = int(bound)
+        # fragments: each sink with the gas within a quarter of the pair separation (its
+        # envelope), as one body at the envelope's centre of mass; binding energy of the
+        # two bodies (the mass in between and around is ignored, so this is conservative
+        # for a pair inside a common envelope)
+        fb = 0
+        best = None
+        for a in range(k.n):
+            for b in range(a + 1, k.n):
+                sep = np.linalg.norm(k.pos[a] - k.pos[b])
+                bodies = []
+                for c in (a, b):
+                    near = np.linalg.norm(g.pos - k.pos[c], axis=1) < 0.25 * sep
+                    M = k.mass[c] + g.mass[near].sum()
+                    X = (k.mass[c] * k.pos[c] + (g.mass[near, None] * g.pos[near]).sum(0)) / M
+                    V = (k.mass[c] * k.vel[c] + (g.mass[near, None] * g.vel[near]).sum(0)) / M
+                    bodies.append((M, X, V))
+                (M1, X1, V1), (M2, X2, V2) = bodies
+                mu = M1 * M2 / (M1 + M2)
+                e = 0.5 * mu * np.sum((V1 - V2) ** 2) - G * M1 * M2 / np.linalg.norm(X1 - X2)
+                fb += e < 0
+                if best is None or e < best[0]:
+                    best = (e, sep, M1, M2)
+        out["bound_fragment_pairs"] = int(fb)
+        if best is not None:
+            out["best_pair_energy"] = float(best[0])
+            out["best_pair_separation"] = float(best[1])
+            out["best_pair_masses"] = f"{best[2]:.3g} + {best[3]:.3g}"
     # density peaks: densest within 4 H, above rho_min
     from sphsim.physics import tree as T
     hi = np.flatnonzero(dense)

@@ -133,6 +133,8 @@ class IntegratorCfg(_M):
     max_rungs: int = Field(12, ge=0, le=30, description="individual steps: depth of the power-of-two hierarchy")
     min_rung: int = Field(0, ge=0, le=30, description="individual steps: every particle on at least this rung (testing)")
     limiter: bool = Field(True, description="individual steps: Saitoh & Makino (2009) limiter, steps <= 4x neighbours'")
+    wakeup: bool = Field(True, description="individual steps (with limiter): wake a particle whose neighbour's new step is "
+                         "4x shorter than its own (Saitoh & Makino 2009; kick corrected as Durier & Dalla Vecchia 2012)")
 
 
 class TimeCfg(_M):

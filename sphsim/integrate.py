@@ -139,3 +139,47 @@ def limit_rungs(rung, query, offs, idx, max_jump=2, passes=2):
             break
         rung[query] = out
     return rung
+
+
+def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, dudt, ndim,
+            max_jump=2):
+    """Wake-up part of the Saitoh & Makino (2009) limiter for block steps, in place.
+
+    After the active particles ``query`` got new rungs at tick ``now``, an inactive
+    neighbour j (in the gather lists ``lists`` = CSR (offs, idx) of the query particles) whose
+    step is more than 2^max_jump times a neighbour's, rung_j < max_i rung_i - max_jump, has
+    its current step cut short: it ends at the first tick after ``now`` on the grid of the
+    required rung r' (t_w = (now // L' + 1) L', L' = 2^(R - r')), never later than the
+    step's original end.  Its opening half kick, given for the full old step L, is corrected
+    to the shortened one (Durier & Dalla Vecchia 2012, eq. 5):
+
+        v_j -= (L - L_new) tau a_j / 2,   u_j -= (L - L_new) tau (du/dt)_j / 2,
+
+    with L_new = t_w - tbeg_j and a_j the acceleration of that opening kick, so that the
+    step closes at t_w with the usual half kick as a KDK step of length L_new.  rung_j
+    becomes r'.  Returns the number of particles woken.
+    """
+    offs, idx = lists
+    if idx.shape[0] == 0:
+        return 0
+    need = np.full(rung.shape[0], -1, dtype=np.int64)
+    src = np.repeat(rung[query] - max_jump, np.diff(offs))
+    np.maximum.at(need, idx, src)  # max is order independent: deterministic
+    cand = np.flatnonzero(~active & (need > rung))
+    if cand.size == 0:
+        return 0
+    Lt = np.left_shift(np.int64(1), R - need[cand])
+    tw = (now // Lt + 1) * Lt
+    tend = tbeg[cand] + length[cand]
+    ok = tw < tend
+    cand, tw = cand[ok], tw[ok]
+    if cand.size == 0:
+        return 0
+    new_len = tw - tbeg[cand]
+    cut = 0.5 * (length[cand] - new_len) * tau
+    vel[cand, :ndim] -= cut[:, None] * acc[cand, :ndim]
+    if u is not None:
+        u[cand] -= cut * dudt[cand]
+    length[cand] = new_len
+    rung[cand] = need[cand]
+    return int(cand.size)

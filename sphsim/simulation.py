@@ -179,6 +179,7 @@ class Simulation:
         self.e0 = None
         self.wall_before = 0.0
         self.updates = 0
+        self.woken = 0  # particles woken by the time-step limiter (this process)
         self.resumed = False
 
     def _restore(self) -> None:
@@ -405,8 +406,12 @@ class Simulation:
                         break
                     rnew[bad] += 1
                 rung[idx] = rnew
-                rung = self._limit(rung, idx)
+                lists = self._neighbour_lists(idx)
+                rung = self._limit(rung, idx, lists)
                 length[idx] = np.left_shift(np.int64(1), (R - rung[idx]))
+                if ic["wakeup"] and lists is not None:
+                    self.woken += integrate.wake_up(rung, length, tbeg, idx, active, lists, nxt, R, tau,
+                                                    g.vel, g.acc, g.u if hyd_u else None, g.dudt, nd)
                 op = np.zeros(g.n)
                 op[idx] = 0.5 * length[idx] * tau
                 integrate.kick_active(g.vel, g.acc, op, active, nd)
@@ -437,15 +442,24 @@ class Simulation:
         if changed:
             self.compute_forces()
 
-    def _limit(self, rung, query):
-        """Apply the Saitoh & Makino limiter to particles ``query`` using the current tree."""
+    def _neighbour_lists(self, query):
+        """Gather lists (r < H_i) of particles ``query`` from the current tree, or None when
+        the limiter is off, hydro is off or there is no tree."""
         if not (self.cfg["integrator"]["limiter"] and self.hydro) or query.size == 0:
-            return rung
+            return None
         tree = getattr(self.forces, "tree", None)
         if tree is None:
-            return rung
+            return None
         from sphsim.physics import tree as T
-        offs, idx = T.neighbours_gather(tree, self.gas.pos, self.gas.pos[query], self.gas.h[query], self.box)
+        return T.neighbours_gather(tree, self.gas.pos, self.gas.pos[query], self.gas.h[query], self.box)
+
+    def _limit(self, rung, query, lists=None):
+        """Apply the Saitoh & Makino limiter to particles ``query`` using the current tree."""
+        if lists is None:
+            lists = self._neighbour_lists(query)
+        if lists is None:
+            return rung
+        offs, idx = lists
         return integrate.limit_rungs(rung, query, offs, idx)
 
     def block_length(self, t_next: float) -> float:

@@ -76,11 +76,12 @@ def test_sedov_keeps_accuracy_with_individual_steps(tmp_path):
     sys.path.insert(0, __import__("os").path.dirname(__file__))
     from test_validation_hydro import _check_sedov, _run
     out = {}
-    for mode in ("global", "individual"):
+    for mode in ("global", "individual", "individual_nowake"):
         d = tmp_path / mode
         d.mkdir()
         snaps = _run("sedov.yaml", d, "initial_conditions.n_particles=4000", "time.t_end=0.03",
-                     "output.snapshot_dt=0.015", f"integrator.timesteps={mode}")
+                     "output.snapshot_dt=0.015", f"integrator.timesteps={mode.split('_')[0]}",
+                     f"integrator.wakeup={'false' if 'nowake' in mode else 'true'}")
         res = _check_sedov(snaps, 0.1, 0.01)
         diag = sorted(d.rglob("diagnostics.csv"))[0]
         out[mode] = (res, read_diagnostics(str(diag))["n_active"][1:].sum())
@@ -91,6 +92,11 @@ def test_sedov_keeps_accuracy_with_individual_steps(tmp_path):
         assert abs(rs / rex - 1) < 0.12 and de < 1e-3
         assert abs(rs / rs_g - 1) < 0.02
     assert upd_i < 0.5 * upd_g
+    # the wake-up (default) keeps energy 4-5x better than the limiter alone (measured
+    # 1.8e-5 / 2.8e-5 vs 1.6e-4 / 1.1e-4 at t = 0.015 / 0.03), for ~6% more updates
+    res_n, upd_n = out["individual_nowake"]
+    assert all(a[3] < 0.5 * b[3] for a, b in zip(res_i, res_n)), (res_i, res_n)
+    assert upd_n < upd_i < 1.2 * upd_n
 
 
 def test_sod_keeps_accuracy_with_individual_steps():
@@ -114,3 +120,27 @@ def test_sod_keeps_accuracy_with_individual_steps():
     assert abs(m["plateau"] / m["plateau_exact"] - 1) < 0.04, m
     assert abs(m["star_left"] / m["star_left_exact"] - 1) < 0.03, m
     assert m["l1"] < 0.02, m
+
+
+def test_wake_up_shortens_step_and_corrects_kick():
+    """Particle 1 (rung 0, a step of 16 ticks begun at tick 0) neighbours particle 0, which
+    at tick 5 drops to rung 4 (1 tick): 1 must be woken to rung 2 (4 ticks), ending at tick
+    8, with its opening half kick cut from 8 to 4 ticks; particle 2 (not a neighbour) and
+    particle 3 (already short enough) are left alone."""
+    R, tau = 4, 0.1
+    rung = np.array([4, 0, 0, 3])
+    length = np.array([1, 16, 16, 2])
+    tbeg = np.array([5, 0, 0, 4])
+    active = np.array([True, False, False, False])
+    offs, idx = np.array([0, 3]), np.array([0, 1, 3])  # neighbours of particle 0: 0, 1, 3
+    acc = np.array([[0, 0, 0], [1.0, 2.0, -1.0], [5, 5, 5], [3, 3, 3]], dtype=float)
+    vel = np.zeros((4, 3))
+    u = np.ones(4)
+    dudt = np.array([0.0, 2.0, 1.0, 1.0])
+    n = integrate.wake_up(rung, length, tbeg, np.array([0]), active, (offs, idx), 5, R, tau,
+                          vel, acc, u, dudt, 3)
+    assert n == 1
+    assert rung.tolist() == [4, 2, 0, 3] and length.tolist() == [1, 8, 16, 2]
+    cut = 0.5 * (16 - 8) * tau
+    assert np.allclose(vel[1], -cut * acc[1]) and np.all(vel[[0, 2, 3]] == 0)
+    assert u[1] == pytest.approx(1 - cut * 2.0) and np.all(u[[0, 2, 3]] == 1)
