@@ -37,7 +37,7 @@ physics:
     switch: balsara              # shear limiter (the bar rotates)
   sinks:
     enabled: true                # fragments become sinks
-    density_threshold: 1.6837e-5 # 1e-11 g/cm^3 in msun/au^3 (Bate et al. 1995)
+    density_threshold: 1.6837e-7 # 1e-13 g/cm^3 = 10 rho_crit [msun/au^3]; 1e-11 was not reached by 1.3 t_ff at N = 8000
     accretion_radius: 20.0       # [au]
     strict: false                # accrete every particle inside the radius
     merge: false                 # keep the two fragments apart
