@@ -2,7 +2,10 @@
 # 1 Msun uniform cloud, R = 5e16 cm = 3342 au, alpha 0.26, beta 0.16, rho0 (1 + 0.1 cos 2 phi).
 # Derived (sphsim.scenarios.boss_bodenheimer.derived): rho0 = 6.394e-12 msun/au^3
 # (3.8e-18 g/cm^3), c_s = 0.03505 au/yr (0.166 km/s), t_ff = sqrt(3 pi/(32 G rho0)) = 34159 yr.
-# Outcome: the bar collapses into two fragments (sinks) on a bound orbit by ~1.2-1.5 t_ff.
+# Expected outcome (Burkert & Bodenheimer 1993, Bate & Burkert 1997): a bar whose ends
+# collapse into a binary by ~1.2-1.5 t_ff. Measured here (docs/scenarios.md): at N = 8000 and
+# 2e4 the bar collapses at its centre instead: one central sink with two spiral arms by
+# 1.5 t_ff. The 1979 variant (configs/boss_bodenheimer_1979.yaml, A = 0.5) forms the binary.
 scenario: boss_bodenheimer       # generator sphsim/scenarios/boss_bodenheimer.py
 dimensions: 3                    # 3D only
 units: {length: au, mass: msun, time: yr}   # G = 39.48 au^3 / (msun yr^2)

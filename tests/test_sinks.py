@@ -355,14 +355,29 @@ output: {snapshot_dt: 0.25}
 
 @pytest.mark.slow
 def test_boss_bodenheimer_forms_two_sinks(tmp_path):
+    """Issues 5/6: configs/boss_bodenheimer_1979.yaml (A = 0.5, N = 8000, to 1.5 t_ff) forms
+    two sinks at the ends of the bar, bound to each other as fragments (each sink with the
+    gas within a quarter of the separation, as scripts/scene_metrics.py measures): measured
+    2 sinks of 0.068 Msun, fragments 0.18 + 0.19 Msun at 516 au, E = -6.4e-4 (~15 min on one
+    core). The A = 0.1 standard config makes one central sink at N <= 2e4 (docs/scenarios.md)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    cfg_path = os.path.join(root, "configs", "boss_bodenheimer.yaml")
-    if not os.path.exists(cfg_path):
-        pytest.skip("configs/boss_bodenheimer.yaml not there yet")
     from sphsim.config import load_config
     from sphsim.simulation import Simulation
-    cfg = load_config(cfg_path, sets=["physics.sinks.enabled=true"])
-    sim = Simulation(cfg, str(tmp_path / "bb"), log_stdout=False)
+    cfg = load_config(os.path.join(root, "configs", "boss_bodenheimer_1979.yaml"))
+    sim = Simulation(cfg, str(tmp_path / "bb"), progress=False, log_stdout=False)
     res = sim.run()
-    assert res.exit_code == 0
-    assert sim.sinks.n == 2
+    assert res.exit_code == 0, res.message
+    k, g, G = sim.sinks, sim.gas, sim.G
+    assert k.n == 2
+    sep = np.linalg.norm(k.pos[0] - k.pos[1])
+    bodies = []
+    for c in (0, 1):
+        near = np.linalg.norm(g.pos - k.pos[c], axis=1) < 0.25 * sep
+        M = k.mass[c] + g.mass[near].sum()
+        X = (k.mass[c] * k.pos[c] + (g.mass[near, None] * g.pos[near]).sum(0)) / M
+        V = (k.mass[c] * k.vel[c] + (g.mass[near, None] * g.vel[near]).sum(0)) / M
+        bodies.append((M, X, V))
+    (M1, X1, V1), (M2, X2, V2) = bodies
+    e = 0.5 * M1 * M2 / (M1 + M2) * np.sum((V1 - V2) ** 2) - G * M1 * M2 / np.linalg.norm(X1 - X2)
+    assert e < 0, (e, sep, M1, M2)
+    assert 100.0 < sep < 2000.0
