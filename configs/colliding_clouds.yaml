@@ -1,13 +1,16 @@
-# Binary star formation from colliding clouds: two 1 Msun clouds of radius 1000 au meet at
-# 0.4 au/yr (1.9 km/s, Mach ~6) with an impact parameter of 500 au.  The shocked slab is
-# Jeans unstable and, spun up by the orbital angular momentum, fragments into a bound pair.
-# Common sound speed from cloud 1: c_s = sqrt((2/5) alpha G M / R) = 0.0688 au/yr; contact
-# after (2500 - 2000)/0.4 = 1250 yr; cloud free-fall time 5590 yr.
+# Binary star formation from colliding clouds: two centrally condensed 1 Msun clouds of
+# radius 1000 au meet at 0.4 au/yr (1.9 km/s, Mach ~6) with an impact parameter of 500 au.
+# Their dense cores survive the collision, collapse into two sinks, and the shocked gas,
+# having lost its share of the orbital energy, binds them: measured (N = 5000) a bound pair
+# of sinks (0.88 + 0.88 Msun at 620 au, t = 10000 yr) in a flat circumbinary disk
+# (docs/scenarios.md). Uniform clouds (profile: uniform) instead make one sink with a disk.
+# c_s = 0.0688 au/yr (E_therm/|E_grav| = 0.249 for this profile); contact after
+# (2500 - 2000)/0.4 = 1250 yr; mean-density free-fall time 5590 yr.
 scenario: colliding_clouds       # generator sphsim/scenarios/colliding_clouds.py
 dimensions: 3                    # 3D
 units: {length: au, mass: msun, time: yr}   # G = 39.48 au^3 / (msun yr^2)
 initial_conditions:
-  n_particles: 10000             # gas particles in both clouds (split by mass)
+  n_particles: 5000              # gas particles in both clouds (split by mass); ~3 CPU min
   seed: 1                        # same seed -> bitwise identical run
   mass_1: 1.0                    # cloud 1 mass [msun]
   mass_2: 1.0                    # cloud 2 mass [msun]
@@ -16,10 +19,10 @@ initial_conditions:
   separation: 2500.0             # initial centre distance along x [au]
   impact_parameter: 500.0        # centre offset along y [au]
   relative_velocity: 0.4         # closing speed [au/yr]
-  alpha_therm: 0.3               # E_therm/|E_grav| of cloud 1 (sets c_s for both)
+  alpha_therm: 0.248608          # E_therm/|E_grav| of cloud 1 (sets c_s = 0.0688 au/yr for both)
   beta_rot: 0.0                  # no cloud spin
-  profile: uniform               # uniform clouds
-  core_radius: 0.25              # (centrally_condensed only)
+  profile: centrally_condensed   # rho ~ 1/(1 + (r/r_core)^2): dense cores that survive the shock
+  core_radius: 0.25              # r_core / radius
   placement: close_packed        # hcp lattice balls
 physics:
   gravity:
