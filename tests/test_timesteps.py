@@ -144,3 +144,18 @@ def test_wake_up_shortens_step_and_corrects_kick():
     cut = 0.5 * (16 - 8) * tau
     assert np.allclose(vel[1], -cut * acc[1]) and np.all(vel[[0, 2, 3]] == 0)
     assert u[1] == pytest.approx(1 - cut * 2.0) and np.all(u[[0, 2, 3]] == 1)
+
+
+@pytest.mark.slow
+def test_evrard_energy_with_individual_steps(tmp_path, cli):
+    """Issue 8: Evrard collapse, N = 1e4, to t = 3 with individual steps: total energy within
+    1% (measured max abs(dE/E) = 8.2e-3 at t = 3 with 4.1e6 particle updates, vs 1.8e-4 and
+    7.8e6 updates with global steps; ~4.5 CPU min)."""
+    from tests.conftest import ROOT
+    r = cli("run", f"{ROOT}/configs/evrard.yaml", "--out", str(tmp_path / "e"), "--quiet",
+            "--set", "integrator.timesteps=individual", "--set", "time.t_end=3.0", timeout=3000)
+    assert r.returncode == 0, r.stderr
+    d = read_diagnostics(str(tmp_path / "e/diagnostics.csv"))
+    assert d["time"][-1] == pytest.approx(3.0)
+    assert np.max(np.abs(d["energy_error"])) < 1e-2
+    assert d["max_rung"].max() >= 3 and d["n_active"][1:].sum() < 0.7 * 1e4 * 780
