@@ -78,6 +78,31 @@ def _ksum(i, H, pos, mass, offs, nbr, a, ndim, kid, box):
     return c * rs * hd, c * drs * hd * invh, cnt
 
 
+@njit(cache=True)
+def _ksum_r(r2b, mb, cnt_all, H, ndim, kid):
+    """rho_sum(H), d rho_sum / dH and the neighbour count from a particle's cached candidate
+    distances r2b[:cnt_all] and masses mb (same sums as ``_ksum``, without re-reading
+    positions; pairs beyond H skipped before the square root)."""
+    invh = 1.0 / H
+    H2 = H * H
+    rs = 0.0
+    drs = 0.0
+    cnt = 0
+    for k in range(cnt_all):
+        r2 = r2b[k]
+        if r2 < H2:
+            q = math.sqrt(r2) * invh
+            if q < 1.0:
+                w = kernel_shape(q, ndim, kid)
+                dw = kernel_dshape(q, ndim, kid)
+                rs += mb[k] * w
+                drs -= mb[k] * (ndim * w + q * dw)
+                cnt += 1
+    c = kernel_norm(ndim, kid)
+    hd = invh ** ndim
+    return c * rs * hd, c * drs * hd * invh, cnt
+
+
 @njit(parallel=True, cache=True)
 def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, max_iter,
            hmax, adaptive, rho, omega, nneigh, status):
@@ -94,12 +119,28 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
             nneigh[i] = c_
             status[a] = ST_DONE
             continue
+        # candidate distances and masses once per particle (in list order, so every sum
+        # below adds the same terms in the same order as a direct pass over the list)
+        k0 = offs[a]
+        nc = offs[a + 1] - k0
+        r2b = np.empty(nc)
+        mb = np.empty(nc)
+        xi = pos[i, 0]
+        yi = pos[i, 1]
+        zi = pos[i, 2]
+        for k in range(nc):
+            j = nbr[k0 + k]
+            dx = min_image(xi - pos[j, 0], box[0])
+            dy = min_image(yi - pos[j, 1], box[1])
+            dz = min_image(zi - pos[j, 2], box[2])
+            r2b[k] = dx * dx + dy * dy + dz * dz
+            mb[k] = mass[j]
         lo = 0.0
         hi = np.inf
         st = ST_DONE
         Hn = Hc
         for it in range(max_iter):
-            r_, dr_, c_ = _ksum(i, Hc, pos, mass, offs, nbr, a, ndim, kid, box)
+            r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
             target = mi * etad / Hc ** ndim
             f = r_ - target
             fp = dr_ + ndim * target / Hc
@@ -133,7 +174,7 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
             status[a] = ST_MORE
             continue
         Hc = Hn
-        r_, dr_, c_ = _ksum(i, Hc, pos, mass, offs, nbr, a, ndim, kid, box)
+        r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
         H[i] = Hc
         rho[i] = r_
         nneigh[i] = c_
