@@ -367,17 +367,13 @@ def test_boss_bodenheimer_forms_two_sinks(tmp_path):
     sim = Simulation(cfg, str(tmp_path / "bb"), progress=False, log_stdout=False)
     res = sim.run()
     assert res.exit_code == 0, res.message
-    k, g, G = sim.sinks, sim.gas, sim.G
-    assert k.n == 2
-    sep = np.linalg.norm(k.pos[0] - k.pos[1])
-    bodies = []
-    for c in (0, 1):
-        near = np.linalg.norm(g.pos - k.pos[c], axis=1) < 0.25 * sep
-        M = k.mass[c] + g.mass[near].sum()
-        X = (k.mass[c] * k.pos[c] + (g.mass[near, None] * g.pos[near]).sum(0)) / M
-        V = (k.mass[c] * k.vel[c] + (g.mass[near, None] * g.vel[near]).sum(0)) / M
-        bodies.append((M, X, V))
-    (M1, X1, V1), (M2, X2, V2) = bodies
-    e = 0.5 * M1 * M2 / (M1 + M2) * np.sum((V1 - V2) ** 2) - G * M1 * M2 / np.linalg.norm(X1 - X2)
-    assert e < 0, (e, sep, M1, M2)
-    assert 100.0 < sep < 2000.0
+    import glob
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("scene_metrics", os.path.join(root, "scripts", "scene_metrics.py"))
+    sm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sm)
+    m = sm.metrics(sorted(glob.glob(str(tmp_path / "bb" / "snapshots" / "*.hdf5")))[-1])
+    assert m["time"] == pytest.approx(cfg["time"]["t_end"])
+    assert sim.sinks.n == 2 and m["n_sink"] == 2
+    assert m["bound_fragment_pairs"] == 1, m
+    assert 100.0 < m["best_pair_separation"] < 2000.0, m

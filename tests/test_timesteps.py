@@ -106,7 +106,7 @@ def test_sod_keeps_accuracy_with_individual_steps():
     import sys
     import tempfile
     sys.path.insert(0, __import__("os").path.dirname(__file__))
-    from test_validation_hydro import SOD_SHOCK, _run, sod_metrics
+    from test_validation_hydro import _run, check_sod_fast, sod_metrics
     with tempfile.TemporaryDirectory() as d:
         snaps = _run("sod.yaml", d, "dimensions=2", "initial_conditions.n_particles=5400",
                      "initial_conditions.cross_section=0.24", "physics.hydro.n_neighbours=50",
@@ -115,11 +115,7 @@ def test_sod_keeps_accuracy_with_individual_steps():
         upd = read_diagnostics(d + "/diagnostics.csv")["n_active"][1:].sum()
     print(f"sod individual: updates {upd:.0f}")
     assert snap.time == pytest.approx(0.2)
-    m = sod_metrics(snap)
-    assert abs(m["shock"] - SOD_SHOCK) < 0.02 * SOD_SHOCK, m
-    assert abs(m["plateau"] / m["plateau_exact"] - 1) < 0.04, m
-    assert abs(m["star_left"] / m["star_left_exact"] - 1) < 0.03, m
-    assert m["l1"] < 0.02, m
+    check_sod_fast(sod_metrics(snap))
 
 
 def test_wake_up_shortens_step_and_corrects_kick():

@@ -72,11 +72,15 @@ def test_sod_fast():
                      "output.snapshot_dt=0.2")
         snap = read_snapshot(snaps[-1])
         assert snap.time == pytest.approx(0.2)
-        m = sod_metrics(snap)
-        assert abs(m["shock"] - SOD_SHOCK) < 0.02 * SOD_SHOCK, m
-        assert abs(m["plateau"] / m["plateau_exact"] - 1) < 0.04, m
-        assert abs(m["star_left"] / m["star_left_exact"] - 1) < 0.03, m
-        assert m["l1"] < 0.02, m
+        check_sod_fast(sod_metrics(snap))
+
+
+def check_sod_fast(m):
+    """The 2D fast tube's bars: shock within 2%, plateau 4%, left star state 3%, L1 < 0.02."""
+    assert abs(m["shock"] - SOD_SHOCK) < 0.02 * SOD_SHOCK, m
+    assert abs(m["plateau"] / m["plateau_exact"] - 1) < 0.04, m
+    assert abs(m["star_left"] / m["star_left_exact"] - 1) < 0.03, m
+    assert m["l1"] < 0.02, m
 
 
 def _plot_sod(snaps_by_n, path):

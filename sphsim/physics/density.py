@@ -51,38 +51,10 @@ def min_image(dx, L):
 
 
 @njit(cache=True)
-def _ksum(i, H, pos, mass, offs, nbr, a, ndim, kid, box):
-    """rho_sum(H), d rho_sum / dH and the neighbour count for particle i (candidate row a)."""
-    invh = 1.0 / H
-    rs = 0.0
-    drs = 0.0
-    cnt = 0
-    xi = pos[i, 0]
-    yi = pos[i, 1]
-    zi = pos[i, 2]
-    for k in range(offs[a], offs[a + 1]):
-        j = nbr[k]
-        dx = min_image(xi - pos[j, 0], box[0])
-        dy = min_image(yi - pos[j, 1], box[1])
-        dz = min_image(zi - pos[j, 2], box[2])
-        r2 = dx * dx + dy * dy + dz * dz
-        q = math.sqrt(r2) * invh
-        if q < 1.0:
-            w = kernel_shape(q, ndim, kid)
-            dw = kernel_dshape(q, ndim, kid)
-            rs += mass[j] * w
-            drs -= mass[j] * (ndim * w + q * dw)
-            cnt += 1
-    c = kernel_norm(ndim, kid)
-    hd = invh ** ndim
-    return c * rs * hd, c * drs * hd * invh, cnt
-
-
-@njit(cache=True)
 def _ksum_r(r2b, mb, cnt_all, H, ndim, kid):
-    """rho_sum(H), d rho_sum / dH and the neighbour count from a particle's cached candidate
-    distances r2b[:cnt_all] and masses mb (same sums as ``_ksum``, without re-reading
-    positions; pairs beyond H skipped before the square root)."""
+    """rho_sum(H), d rho_sum / dH and the neighbour count of one particle from its cached
+    candidate distances r2b[:cnt_all] and masses mb (list order; pairs beyond H skipped
+    before the square root)."""
     invh = 1.0 / H
     H2 = H * H
     rs = 0.0
@@ -112,13 +84,6 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
         mi = mass[i]
         rsa = rsearch[a]
         Hc = min(H[i], rsa)
-        if not adaptive:
-            r_, dr_, c_ = _ksum(i, Hc, pos, mass, offs, nbr, a, ndim, kid, box)
-            rho[i] = r_
-            omega[i] = 1.0
-            nneigh[i] = c_
-            status[a] = ST_DONE
-            continue
         # candidate distances and masses once per particle (in list order, so every sum
         # below adds the same terms in the same order as a direct pass over the list)
         k0 = offs[a]
@@ -135,6 +100,13 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
             dz = min_image(zi - pos[j, 2], box[2])
             r2b[k] = dx * dx + dy * dy + dz * dz
             mb[k] = mass[j]
+        if not adaptive:
+            r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
+            rho[i] = r_
+            omega[i] = 1.0
+            nneigh[i] = c_
+            status[a] = ST_DONE
+            continue
         lo = 0.0
         hi = np.inf
         st = ST_DONE
