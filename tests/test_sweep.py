@@ -26,8 +26,9 @@ output: {snapshot_dt: 0.02}
 """
 
 # long enough (600 steps) to be killed mid-run; a checkpoint every 0.1 s of wall time
-LONG = TINY.replace("t_end: 0.04", "t_end: 0.3").replace(
-    "snapshot_dt: 0.02}", "snapshot_dt: 0.1, checkpoint_wall_s: 0.1}") + "integrator: {dt_max: 0.0005}\n"
+LONG_T_END = 2.0  # ~4000 steps of 50 particles: several seconds even on an idle machine
+LONG = TINY.replace("t_end: 0.04", f"t_end: {LONG_T_END}").replace(
+    "snapshot_dt: 0.02}", "snapshot_dt: 0.5, checkpoint_wall_s: 0.1}") + "integrator: {dt_max: 0.0005}\n"
 
 
 def rows(d):
@@ -174,7 +175,7 @@ def test_killed_sweep_resumes_on_rerun(tmp_path):
     assert "resume physics.eos.K=" in r.stdout
     rs = rows(out)
     assert [row["status"] for row in rs] == ["finished", "finished"]
-    assert all(float(row["time"]) == pytest.approx(0.3) for row in rs)
+    assert all(float(row["time"]) == pytest.approx(LONG_T_END) for row in rs)
     resumed = 0
     for d in unfinished:
         with open(os.path.join(d, "log.txt")) as f:
