@@ -151,7 +151,7 @@ def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, 
     its current step cut short: it ends at the first tick after ``now`` on the grid of the
     required rung r' (t_w = (now // L' + 1) L', L' = 2^(R - r')), never later than the
     step's original end.  Its opening half kick, given for the full old step L, is corrected
-    to the shortened one (Durier & Dalla Vecchia 2012, eq. 5):
+    to the shortened one (Durier & Dalla Vecchia 2012, MNRAS 419, 465):
 
         v_j -= (L - L_new) tau a_j / 2,   u_j -= (L - L_new) tau (du/dt)_j / 2,
 
