@@ -45,6 +45,11 @@ from numba import njit, prange, get_num_threads
 
 from .tree import Tree, build_tree, check_finite, node_max, _gather
 
+# the only fast-math flag used: fused multiply-add contraction (fewer roundings, ~7% faster
+# on the gravity sums; no reassociation, so the summation order and the bitwise
+# independence of thread count and active set are kept)
+CONTRACT = {"contract"}
+
 H_FACTOR = 2.8  # spline support h = 2.8 eps (Springel 2005)
 
 THETA_WARN = 1.0
@@ -273,44 +278,69 @@ def _interact(tx, ty, tz, teps, tid, nt, cells, nc, leafs, nl, spos, smass, seps
     return cbuf
 
 
+@njit(cache=True, parallel=True)
+def _walk_rows(bmin, bmax, com, centre, half, epsmax, itheta):
+    """The node data a group walk reads, one 11-double row per node (bmin, bmax, com, the
+    opening radius lim = 2 half / theta + |com - centre| and 2.8 epsmax), so a visited
+    node costs one or two cache lines instead of one per array, and no square root."""
+    nn = bmin.shape[0]
+    wk = np.empty((nn, 11))
+    for nd in prange(nn):
+        dl2 = 0.0
+        for a in range(3):
+            wk[nd, a] = bmin[nd, a]
+            wk[nd, 3 + a] = bmax[nd, a]
+            wk[nd, 6 + a] = com[nd, a]
+            dc = com[nd, a] - centre[nd, a]
+            dl2 += dc * dc
+        wk[nd, 9] = 2.0 * half[nd] * itheta + np.sqrt(dl2)
+        wk[nd, 10] = 2.8 * epsmax[nd]
+    return wk
+
+
 @njit(cache=True, error_model="numpy")
-def _walk_g(g0, g1, g2, G0, G1, G2, geps, theta, pp_max, nxt, leaf, count, bmin, bmax, com,
-            epsmax, centre, half, cells, leafs):
-    """Interaction lists of a target box [g, G]: accepted nodes (multipoles) and particle
-    nodes (leaves, or any opened node holding <= pp_max particles: summed directly)."""
+def _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf, count, wk, cells, leafs):
+    """Interaction lists of a target box [g, G] (node data from ``_walk_rows``): accepted
+    nodes (multipoles) and particle nodes (leaves, or any opened node holding <= pp_max
+    particles: summed directly)."""
     nn = nxt.shape[0]
     nc = 0
     nl = 0
     nd = 0
-    itheta = 1.0 / theta
+    hg = 2.8 * geps
     while nd < nn:
+        # squared distance between the node's box and the group's box
         s2 = 0.0
-        t = bmin[nd, 0] - G0
-        t = t if t > g0 - bmax[nd, 0] else g0 - bmax[nd, 0]
+        t = wk[nd, 0] - G0
+        t = t if t > g0 - wk[nd, 3] else g0 - wk[nd, 3]
         s2 += t * t if t > 0.0 else 0.0
-        t = bmin[nd, 1] - G1
-        t = t if t > g1 - bmax[nd, 1] else g1 - bmax[nd, 1]
+        t = wk[nd, 1] - G1
+        t = t if t > g1 - wk[nd, 4] else g1 - wk[nd, 4]
         s2 += t * t if t > 0.0 else 0.0
-        t = bmin[nd, 2] - G2
-        t = t if t > g2 - bmax[nd, 2] else g2 - bmax[nd, 2]
+        t = wk[nd, 2] - G2
+        t = t if t > g2 - wk[nd, 5] else g2 - wk[nd, 5]
         s2 += t * t if t > 0.0 else 0.0
-        e = geps if geps > epsmax[nd] else epsmax[nd]
-        hs = 2.8 * e
+        hs = hg if hg > wk[nd, 10] else wk[nd, 10]
         far = s2 > 0.0 and s2 > hs * hs
         if far:
+            # squared distance from the node's com to the group's box
             d2 = 0.0
-            dl2 = 0.0
-            for a in range(3):
-                c = com[nd, a]
-                lo = g0 if a == 0 else (g1 if a == 1 else g2)
-                hi = G0 if a == 0 else (G1 if a == 1 else G2)
-                if c < lo:
-                    d2 += (lo - c) * (lo - c)
-                elif c > hi:
-                    d2 += (c - hi) * (c - hi)
-                dc = c - centre[nd, a]
-                dl2 += dc * dc
-            lim = 2.0 * half[nd] * itheta + np.sqrt(dl2)
+            c = wk[nd, 6]
+            if c < g0:
+                d2 += (g0 - c) * (g0 - c)
+            elif c > G0:
+                d2 += (c - G0) * (c - G0)
+            c = wk[nd, 7]
+            if c < g1:
+                d2 += (g1 - c) * (g1 - c)
+            elif c > G1:
+                d2 += (c - G1) * (c - G1)
+            c = wk[nd, 8]
+            if c < g2:
+                d2 += (g2 - c) * (g2 - c)
+            elif c > G2:
+                d2 += (c - G2) * (c - G2)
+            lim = wk[nd, 9]
             if d2 > lim * lim:
                 if nc >= cells.shape[0]:
                     cells = _grow_i(cells, nc + 1)
@@ -331,7 +361,7 @@ def _walk_g(g0, g1, g2, G0, G1, G2, geps, theta, pp_max, nxt, leaf, count, bmin,
     return cells, nc, leafs, nl
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", fastmath=CONTRACT)
 def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
                 count, mass, com, quad, multipole, ax, ay, az, ph, cbuf, sbuf):
     """Accumulate (G = 1) accelerations/potentials of nt targets from the lists.
@@ -502,8 +532,7 @@ def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps
 
 @njit(cache=True)
 def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
-                leaf, bmin, bmax, centre, half, mass, com, quad, epsmax, theta, multipole, G,
-                pp_max):
+                leaf, wk, mass, com, quad, multipole, G, pp_max):
     """Target groups c, c + nchunk, ... (own buffers; writes only their particles' slots).
     A group is a run of Morton-consecutive particles gof[g]:gof[g+1]; its box is the tight
     box of all its particles."""
@@ -555,9 +584,8 @@ def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, co
                 nt += 1
         if nt == 0:
             continue
-        cells, nc, leafs, nl = _walk_g(g0, g1, g2, G0, G1, G2, geps, theta, pp_max, nxt,
-                                       leaf, count, bmin, bmax, com, epsmax, centre, half,
-                                       cells, leafs)
+        cells, nc, leafs, nl = _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf,
+                                       count, wk, cells, leafs)
         cbuf, sbuf = _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass,
                                  seps, start, count, mass, com, quad, multipole, ax, ay, az,
                                  ph, cbuf, sbuf)
@@ -591,16 +619,15 @@ def _target_groups(start, count, leaves, gmax):
 
 
 @njit(cache=True, parallel=True)
-def _tree_self(gof, spos, smass, seps, active_s, start, count, nxt, leaf, bmin, bmax,
-               centre, half, mass, com, quad, epsmax, theta, multipole, G, nthreads, pp_max):
+def _tree_self(gof, spos, smass, seps, active_s, start, count, nxt, leaf, wk, mass, com,
+               quad, multipole, G, nthreads, pp_max):
     n = spos.shape[0]
     acc = np.zeros((n, 3))
     pot = np.zeros(n)
     nchunk = min(gof.shape[0] - 1, 32 * nthreads)
     for c in prange(nchunk):
         _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
-                    leaf, bmin, bmax, centre, half, mass, com, quad, epsmax, theta,
-                    multipole, G, pp_max)
+                    leaf, wk, mass, com, quad, multipole, G, pp_max)
     return acc, pot
 
 
@@ -726,12 +753,13 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     # opening, no gain); groups shrink to single leaves below N ~ 256 x 2
     gmax = max(1, min(int(TUNE["group"]), n // 256))
     gof = _target_groups(tree.start, tree.count, tree.leaves, gmax)
+    wk = _walk_rows(tree.bmin, tree.bmax, tree.com, tree.centre, tree.half, epsmax,
+                    1.0 / float(theta))
     old = numba.set_parallel_chunksize(1)  # dynamic scheduling: threads stay balanced
     try:
         acc_s, pot_s = _tree_self(gof, tree.spos, tree.smass, seps, act_s, tree.start,
-                                  tree.count, tree.next, tree.leaf, tree.bmin, tree.bmax,
-                                  tree.centre, tree.half, tree.mass, tree.com, tree.quad,
-                                  epsmax, float(theta), int(multipole), float(G),
+                                  tree.count, tree.next, tree.leaf, wk, tree.mass, tree.com,
+                                  tree.quad, int(multipole), float(G),
                                   int(get_num_threads()), int(TUNE["pp_max"]))
     finally:
         numba.set_parallel_chunksize(old)
