@@ -5,8 +5,9 @@ usage:
   NUMBA_NUM_THREADS=2 python scripts/bench_gravity.py --neighbours --n 100000
   NUMBA_NUM_THREADS=2 python scripts/bench_gravity.py --jit      # cold (empty cache) vs warm start
 
-Gravity rows: sphsim and pytreegrav on the same particles in one process (median of >= 3
-evaluations after a warm-up; sphsim time includes the tree build); errors against direct
+Gravity rows: sphsim and pytreegrav on the same particles in one process, called in
+alternation (>= 5 pairs after a warm-up of each; medians; speed ratio = median of the
+per-pair ratios; sphsim time includes the tree build); errors against direct
 summation on 2000 random targets. The machine (CPU, cores, load average) is printed first.
 """
 import argparse
@@ -78,5 +79,5 @@ else:
             r = bench_gravity(n, th, a.dist, "pytreegrav", multipole=a.multipole)
             print(f"| {n} | {th} | {r['seconds_per_eval']:.3g} | {r['rms_rel_error']:.2e} | {r['p99_rel_error']:.2e} "
                   f"| {r['pytreegrav_seconds_per_eval']:.3g} | {r['pytreegrav_rms_rel_error']:.2e} | {r['pytreegrav_p99_rel_error']:.2e} "
-                  f"| {r['pytreegrav_seconds_per_eval'] / r['seconds_per_eval']:.2f} |", flush=True)
+                  f"| {r['speed_ratio']:.2f} |", flush=True)
     header()

@@ -66,6 +66,22 @@ def _time(fn, min_total=1.0, max_rep=5):
     return float(np.median(times)), out
 
 
+def _time_pairs(fa, fb, min_pairs=5, min_total=2.0, max_pairs=9):
+    """Wall times of alternating calls fa, fb, fa, fb, ... after one warm-up call of each:
+    ``(times_a, times_b, last_a, last_b)``."""
+    ra = fa()
+    rb = fb()
+    ta, tb = [], []
+    while len(ta) < max_pairs and (len(ta) < min_pairs or sum(ta) + sum(tb) < min_total):
+        t0 = time.perf_counter()
+        ra = fa()
+        ta.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        rb = fb()
+        tb.append(time.perf_counter() - t0)
+    return ta, tb, ra, rb
+
+
 def machine_info() -> dict:
     """CPU model (lscpu / /proc/cpuinfo), core count and the 1-min load average."""
     import os
@@ -148,14 +164,13 @@ def bench_gravity(n: int, theta: float, dist: str = "plummer", compare=None,
         tree = build_tree(pos, m, 3)
         return gravity_tree(tree, pos, m, eps, G, theta, multipole)
 
-    secs, (acc, _) = _time(run)
+    if compare is None:
+        secs, (acc, _) = _time(run)
     sel = np.sort(rng.choice(n, min(n_targets, n), replace=False))
     active = np.zeros(n, dtype=bool)
     active[sel] = True
     ad, _ = gravity_direct(pos, m, eps, G, active)
-    rms, p99 = _errors(acc[sel], ad[sel])
-    out = {"n": n, "theta": theta, "dist": dist, "multipole": multipole, "softening": softening,
-           "seconds_per_eval": secs, "rms_rel_error": rms, "p99_rel_error": p99}
+    out = {"n": n, "theta": theta, "dist": dist, "multipole": multipole, "softening": softening}
     if compare == "pytreegrav":
         try:
             import pytreegrav
@@ -168,10 +183,18 @@ def bench_gravity(n: int, theta: float, dist: str = "plummer", compare=None,
             return pytreegrav.Accel(pos, m, hsoft, G=G, theta=theta, parallel=True,
                                     quadrupole=(multipole == 2))
 
-        psecs, pacc = _time(run_ptg)
+        # interleaved (sphsim, pytreegrav) pairs, so that a drift of the machine's speed
+        # (shared hosts) hits both codes alike; ratio = median of the per-pair ratios
+        ts, tp, out_s, pacc = _time_pairs(run, run_ptg)
+        acc = out_s[0]
         prms, pp99 = _errors(np.asarray(pacc)[sel], ad[sel])
-        out.update({"pytreegrav_seconds_per_eval": psecs, "pytreegrav_rms_rel_error": prms,
-                    "pytreegrav_p99_rel_error": pp99})
+        out.update({"pytreegrav_seconds_per_eval": float(np.median(tp)),
+                    "pytreegrav_rms_rel_error": prms, "pytreegrav_p99_rel_error": pp99,
+                    "speed_ratio": float(np.median(np.asarray(tp) / np.asarray(ts))),
+                    "pairs": len(ts)})
+        secs = float(np.median(ts))
+    rms, p99 = _errors(acc[sel], ad[sel])
+    out.update({"seconds_per_eval": secs, "rms_rel_error": rms, "p99_rel_error": p99})
     return out
 
 
@@ -199,3 +222,5 @@ def gravity_cmd(
     if compare:
         for k in ("seconds_per_eval", "rms_rel_error", "p99_rel_error"):
             typer.echo(f"pytreegrav_{k}: {res['pytreegrav_' + k]:.6g}")
+        typer.echo(f"speed_ratio: {res['speed_ratio']:.3g}  (pytreegrav / sphsim, median of "
+                   f"{res['pairs']} alternating pairs)")
