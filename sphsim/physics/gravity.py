@@ -620,15 +620,14 @@ def _target_groups(start, count, leaves, gmax):
 
 @njit(cache=True, parallel=True)
 def _tree_self(gof, spos, smass, seps, active_s, start, count, nxt, leaf, wk, mass, com,
-               quad, multipole, G, nthreads, pp_max):
-    n = spos.shape[0]
-    acc = np.zeros((n, 3))
-    pot = np.zeros(n)
-    nchunk = min(gof.shape[0] - 1, 32 * nthreads)
+               quad, multipole, G, nchunk, pp_max, acc, pot):
+    """Groups in nchunk interleaved chunks (a group's result does not depend on its chunk).
+    acc, pot: zeroed outputs, allocated by the caller: this runs with a parallel chunk
+    size of 1, under which an array expression here (np.zeros) would become a parfor
+    scheduled one element at a time (measured: 1.6 ms of overhead at N = 1649)."""
     for c in prange(nchunk):
         _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
                     leaf, wk, mass, com, quad, multipole, G, pp_max)
-    return acc, pot
 
 
 @njit(cache=True, parallel=True)
@@ -755,12 +754,18 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     gof = _target_groups(tree.start, tree.count, tree.leaves, gmax)
     wk = _walk_rows(tree.bmin, tree.bmax, tree.com, tree.centre, tree.half, epsmax,
                     1.0 / float(theta))
+    acc_s = np.zeros((n, 3))
+    pot_s = np.zeros(n)
+    # 32 chunks per thread for balance, but no more than ~1 per 8 active targets: each
+    # chunk costs ~5 us to schedule (small active sets of individual time steps)
+    nth = int(get_num_threads())
+    nact = n if active is None else int(np.count_nonzero(act_s))
+    nchunk = max(1, min(gof.shape[0] - 1, 32 * nth, max(2 * nth, nact // 8)))
     old = numba.set_parallel_chunksize(1)  # dynamic scheduling: threads stay balanced
     try:
-        acc_s, pot_s = _tree_self(gof, tree.spos, tree.smass, seps, act_s, tree.start,
-                                  tree.count, tree.next, tree.leaf, wk, tree.mass, tree.com,
-                                  tree.quad, int(multipole), float(G),
-                                  int(get_num_threads()), int(TUNE["pp_max"]))
+        _tree_self(gof, tree.spos, tree.smass, seps, act_s, tree.start, tree.count, tree.next,
+                   tree.leaf, wk, tree.mass, tree.com, tree.quad, int(multipole), float(G),
+                   nchunk, int(TUNE["pp_max"]), acc_s, pot_s)
     finally:
         numba.set_parallel_chunksize(old)
     return _scatter_back(acc_s, pot_s, tree.order)
