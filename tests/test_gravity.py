@@ -115,6 +115,11 @@ def test_tree_at_points_and_active():
     a1, p1 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=act)
     a2, p2 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7)
     assert np.array_equal(a1[act], a2[act]) and np.all(a1[~act] == 0) and np.all(p1[~act] == 0)
+    # a handful of active targets runs in fewer parallel chunks: the same bits
+    few = np.zeros(5000, bool)
+    few[[3, 700, 701, 2500, 4999]] = True
+    a3, p3 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=few)
+    assert np.array_equal(a3[few], a2[few]) and np.array_equal(p3[few], p2[few])
 
 
 def test_softening_kernel():
