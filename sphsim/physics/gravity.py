@@ -35,7 +35,14 @@ sum m (3 x_a x_b - r^2 delta_ab), x = target - com)
     a   = -G M x / r^3 + G [ Q.x / r^5 - 5 (x.Q.x) x / (2 r^7) ].
 
 2D runs use the same 1/r^2 law in the z = 0 plane. Walk and sums are in a fixed order,
-so results are identical for any number of threads.
+so results are identical for any number of threads, and a particle's result does not
+depend on which other particles are active.
+
+Engine notes (docs/performance.md): the walk reads one packed row per node
+(``_walk_rows``: box, com, the opening radius l/theta + delta precomputed per call); the
+sums use fused multiply-adds (``fastmath={"contract"}`` only, no reassociation); groups
+run in interleaved chunks with dynamic scheduling (chunk size 1), so nothing in the
+parallel function may be an array expression (it would be scheduled element by element).
 """
 from __future__ import annotations
 
