@@ -1170,21 +1170,35 @@ def within_from_candidates(pos, h, targets, cand_offs, cand_idx, box=None):
     return goffs, gidx
 
 
-@njit(cache=True)
-def _transpose(goffs, gidx, n):
-    """CSR transpose: row j lists every i with j in row i, ascending (i visited in order)."""
-    cnt = np.zeros(n + 1, dtype=np.int64)
-    for k in range(gidx.shape[0]):
-        cnt[gidx[k] + 1] += 1
+@njit(cache=True, parallel=True)
+def _transpose(goffs, gidx, n, nchunk):
+    """CSR transpose: row j lists every i with j in row i, ascending.  The rows i are cut
+    into nchunk contiguous ranges counted and filled in parallel; within row j, range c's
+    entries come before range c + 1's, so the result is the serial one for any nchunk."""
+    cnt = np.zeros((nchunk, n), dtype=np.int64)
+    for c in prange(nchunk):
+        i0 = c * n // nchunk
+        i1 = (c + 1) * n // nchunk
+        for k in range(goffs[i0], goffs[i1]):
+            cnt[c, gidx[k]] += 1
+    toffs = np.empty(n + 1, dtype=np.int64)
+    run = 0
     for j in range(n):
-        cnt[j + 1] += cnt[j]
-    toffs = cnt.copy()
-    tidx = np.empty(gidx.shape[0], dtype=np.int64)
-    for i in range(n):
-        for k in range(goffs[i], goffs[i + 1]):
-            j = gidx[k]
-            tidx[cnt[j]] = i
-            cnt[j] += 1
+        toffs[j] = run
+        for c in range(nchunk):
+            t = cnt[c, j]
+            cnt[c, j] = run    # now: where range c's entries of row j start
+            run += t
+    toffs[n] = run
+    tidx = np.empty(run, dtype=np.int64)
+    for c in prange(nchunk):
+        i0 = c * n // nchunk
+        i1 = (c + 1) * n // nchunk
+        for i in range(i0, i1):
+            for k in range(goffs[i], goffs[i + 1]):
+                j = gidx[k]
+                tidx[cnt[c, j]] = i
+                cnt[c, j] += 1
     return toffs, tidx
 
 
@@ -1227,7 +1241,7 @@ def symmetric_from_candidates(pos, h, cand_offs, cand_idx, box=None):
     h = np.ascontiguousarray(h, dtype=np.float64)
     n = h.shape[0]
     goffs, gidx = within_from_candidates(pos, h, np.arange(n, dtype=np.int64), cand_offs, cand_idx, box)
-    toffs, tidx = _transpose(goffs, gidx, n)
+    toffs, tidx = _transpose(goffs, gidx, n, max(1, min(get_num_threads(), n)))
     ucnt = np.empty(n, dtype=np.int64)
     _union_rows(goffs, gidx, toffs, tidx, goffs, ucnt, True)
     uoffs = np.zeros(n + 1, dtype=np.int64)
