@@ -177,7 +177,7 @@ class ForceCalculator:
                 tree, gas.pos, gas.mass, gas.h, self.ndim, self.kid, float(self.hcfg["n_neighbours"]), self.box,
                 adaptive=self.hcfg["smoothing"] == "adaptive", tol=float(self.hcfg["h_tolerance"]),
                 lists_out=cand, **({} if act is None else dict(active=act, rho=gas.rho, omega=gas.omega)))
-            # (solved particles, candidate CSR) for the limiter's neighbour lists
+            # (solved particles, their gather rows r < H_i) for the limiter's neighbour lists
             self.candidates = ((np.arange(gas.n, dtype=np.int64) if act is None else np.flatnonzero(act)),
                                cand[0][0], cand[0][1]) if cand else None
             gas.h, gas.rho, gas.omega = h, rho, omega
@@ -190,8 +190,8 @@ class ForceCalculator:
             gas.P, gas.cs = eos.compute_eos(gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
             v = self.vcfg
             rows = None
-            if cand and act is None:   # the density gather's candidates give hydro's symmetric rows
-                rows = T.symmetric_from_candidates(gas.pos, gas.h, cand[0][0], cand[0][1], self.box)
+            if cand and act is None:   # the density solver's gather rows give hydro's symmetric rows
+                rows = T.symmetric_from_gather(cand[0][0], cand[0][1])
             a_h, dudt, vsig, divv, curlv = hydro.hydro_forces(
                 tree, gas.pos, vel, gas.mass, gas.h, gas.rho, gas.P, gas.cs, gas.omega, gas.alpha,
                 self.ndim, self.kid, self.box, visc_form=0 if v["form"] == "signal" else 1, beta=float(v["beta"]),

@@ -526,8 +526,8 @@ class Simulation:
         from sphsim.physics import tree as T
         c = getattr(self.forces, "candidates", None)
         if c is not None and c[0].shape[0] == query.shape[0] and np.array_equal(c[0], query):
-            # the density solver's candidates of these particles, at the same positions and h
-            return T.within_from_candidates(self.gas.pos, self.gas.h, query, c[1], c[2], self.box)
+            # the density solver's gather rows of these particles, at the same positions and h
+            return c[1], c[2]
         tree = getattr(self.forces, "tree", None)
         if tree is None:
             return None

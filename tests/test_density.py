@@ -194,3 +194,41 @@ def test_active_mask_bitwise_identical(adaptive):
     assert np.all(d[1][~act] == 0.0) and np.all(d[2][~act] == 1.0)
     with pytest.raises(ValueError, match="active"):
         compute_density(tree, pos, mass, h0, 3, 0, 58, box, active=act[:10])
+
+
+@pytest.mark.parametrize("boxv", [0.0, 1.0])
+def test_fused_gather_and_solve_equal_the_two_pass_path(boxv):
+    """Round 0 fuses the tree gather with the root solve: h, rho, omega, nneigh are bitwise
+    those of the separate gather + solve (the ``gather`` hook), for all and for a subset of
+    particles, open and periodic; the returned lists are exactly the gather rows at the final
+    h (what hydro's symmetric rows and the limiter are built from)."""
+    from sphsim.physics.tree import neighbours_gather
+    rng = np.random.default_rng(11)
+    n = 3000
+    pos = rng.uniform(0, 1, (n, 3))
+    pos[: n // 4] = (0.5 + 0.04 * rng.normal(size=(n // 4, 3))) % 1.0   # a clump: mixed h
+    mass = rng.uniform(0.5, 1.5, n) / n
+    box = np.full(3, boxv)
+    tree = build_tree(pos, mass, 3)
+
+    def two_pass(p, q, r, b):
+        return neighbours_gather(tree, p, q, r, b)
+
+    h = compute_density(tree, pos, mass, np.zeros(n), 3, 0, 50, box)[0]
+    h0 = h * rng.uniform(0.97, 1.03, n)      # a drifted guess: a few Newton steps, no re-gather
+    for act in (None, rng.uniform(size=n) < 0.1):
+        kw = {} if act is None else {"active": act}
+        lists = []
+        fused = compute_density(tree, pos, mass, h0, 3, 0, 50, box, lists_out=lists, **kw)
+        ref = compute_density(tree, pos, mass, h0, 3, 0, 50, box, gather=two_pass, **kw)
+        for f, r in zip(fused, ref):
+            assert np.array_equal(f, r)
+        q = np.arange(n) if act is None else np.flatnonzero(act)
+        o, i = neighbours_gather(tree, pos, pos[q], fused[0][q], box)
+        assert len(lists) == 1
+        assert np.array_equal(lists[0][0], o) and np.array_equal(lists[0][1], i)
+        assert 30 * len(q) < len(i) < 80 * len(q)
+    # a bad guess (re-gathers after the fused round) still gives the two-pass answer
+    for f, r in zip(compute_density(tree, pos, mass, 0.3 * h, 3, 0, 50, box),
+                    compute_density(tree, pos, mass, 0.3 * h, 3, 0, 50, box, gather=two_pass)):
+        assert np.array_equal(f, r)

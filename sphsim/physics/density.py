@@ -35,6 +35,7 @@ import numpy as np
 from numba import njit, prange
 
 from .kernels import kernel_dshape, kernel_norm, kernel_shape, eta_for, min_neighbours
+from .tree import group_box, group_walk, wave_next
 
 ST_DONE = 0
 ST_MORE = 1   # root lies beyond the candidate radius: re-gather
@@ -84,6 +85,58 @@ def _ksum_r(r2b, mb, cnt_all, H, ndim, kid):
     return c * rs * hd, c * drs * hd * invh, cnt
 
 
+@njit(cache=True, inline="always")
+def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, adaptive):
+    """Root H of one particle from its candidate distances r2b[:nc] (masses mb), starting
+    from H0 within the candidate radius rsa (see module docstring).
+
+    Returns ``(H, rho, omega, nneigh, status)``; for ``ST_MORE`` only H (the next guess)
+    is meaningful; with ``adaptive=False`` H is the input (min(H0, rsa)) and omega = 1."""
+    Hc = min(H0, rsa)
+    if not adaptive:
+        r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
+        return Hc, r_, 1.0, c_, ST_DONE
+    lo = 0.0
+    hi = np.inf
+    st = ST_DONE
+    Hn = Hc
+    for it in range(max_iter):
+        r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
+        target = mi * etad / Hc ** ndim
+        f = r_ - target
+        fp = dr_ + ndim * target / Hc
+        if f < 0.0:
+            lo = Hc
+        else:
+            hi = Hc
+        if f < 0.0 and Hc >= hmax:
+            st = ST_CAPPED
+            Hn = hmax
+            break
+        Hn = Hc - f / fp if fp > 0.0 else -1.0
+        upper = min(hi, rsa, hmax)
+        if not (Hn > lo and Hn < upper):
+            if hi < np.inf:
+                Hn = 0.5 * (lo + hi)
+            elif Hc >= hmax or (Hc >= rsa and rsa >= hmax):
+                Hn = hmax
+            elif Hc >= rsa:
+                # root beyond the candidate radius: re-gather around a larger guess
+                g = Hn if Hn > rsa else 1.5 * rsa
+                return min(g, 2.0 * rsa, hmax), 0.0, 1.0, 0, ST_MORE
+            else:
+                Hn = min(2.0 * Hc, rsa, hmax)
+        if abs(Hn - Hc) < tol * Hc:
+            break
+        Hc = Hn
+    Hc = Hn
+    r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
+    om = 1.0 + Hc * dr_ / (ndim * r_) if r_ > 0.0 else 1.0
+    if st == ST_CAPPED or not (om > 0.05) or not math.isfinite(om):
+        om = 1.0
+    return Hc, r_, om, c_, st
+
+
 @njit(parallel=True, cache=True)
 def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, max_iter,
            hmax, adaptive, rho, omega, nneigh, status):
@@ -91,9 +144,6 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
     per = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
     for a in prange(active.shape[0]):
         i = active[a]
-        mi = mass[i]
-        rsa = rsearch[a]
-        Hc = min(H[i], rsa)
         # candidate distances and masses once per particle (in list order, so every sum
         # below adds the same terms in the same order as a direct pass over the list)
         k0 = offs[a]
@@ -114,61 +164,202 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
                 dz = min_image(dz, box[2])
             r2b[k] = dx * dx + dy * dy + dz * dz
             mb[k] = mass[j]
-        if not adaptive:
-            r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
+        Hw, r_, om, c_, st = _solve_one(r2b, mb, nc, mass[i], H[i], rsearch[a], etad, ndim,
+                                        kid, tol, max_iter, hmax, adaptive)
+        if adaptive:
+            H[i] = Hw
+        if st != ST_MORE:
             rho[i] = r_
-            omega[i] = 1.0
+            omega[i] = om
             nneigh[i] = c_
-            status[a] = ST_DONE
-            continue
-        lo = 0.0
-        hi = np.inf
-        st = ST_DONE
-        Hn = Hc
-        for it in range(max_iter):
-            r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
-            target = mi * etad / Hc ** ndim
-            f = r_ - target
-            fp = dr_ + ndim * target / Hc
-            if f < 0.0:
-                lo = Hc
-            else:
-                hi = Hc
-            if f < 0.0 and Hc >= hmax:
-                st = ST_CAPPED
-                Hn = hmax
-                break
-            Hn = Hc - f / fp if fp > 0.0 else -1.0
-            upper = min(hi, rsa, hmax)
-            if not (Hn > lo and Hn < upper):
-                if hi < np.inf:
-                    Hn = 0.5 * (lo + hi)
-                elif Hc >= hmax or (Hc >= rsa and rsa >= hmax):
-                    Hn = hmax
-                elif Hc >= rsa:
-                    # root beyond the candidate radius: re-gather around a larger guess
-                    g = Hn if Hn > rsa else 1.5 * rsa
-                    H[i] = min(g, 2.0 * rsa, hmax)
-                    st = ST_MORE
-                    break
-                else:
-                    Hn = min(2.0 * Hc, rsa, hmax)
-            if abs(Hn - Hc) < tol * Hc:
-                break
-            Hc = Hn
-        if st == ST_MORE:
-            status[a] = ST_MORE
-            continue
-        Hc = Hn
-        r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
-        H[i] = Hc
-        rho[i] = r_
-        nneigh[i] = c_
-        om = 1.0 + Hc * dr_ / (ndim * r_) if r_ > 0.0 else 1.0
-        if st == ST_CAPPED or not (om > 0.05) or not math.isfinite(om):
-            om = 1.0
-        omega[i] = om
         status[a] = st
+
+
+@njit(cache=True, error_model="numpy")
+def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, nxt, leaf,
+                start, count, bmin, bmax, box, slack, periodic, H, etad, ndim, kid, tol,
+                max_iter, hmax, adaptive, rho, omega, nneigh, status, out, o0, cap, qstart,
+                qcnt, base, cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rH, rr, ro, rn, rs,
+                rw, rm):
+    """Gather and solve one group of queries gs..ge-1 (row qrow[k], particle act[row]):
+    one tree walk for the group, candidates packed in ascending original index, then per
+    query its candidates within qr[k] (the arithmetic of ``tree.neighbours_gather`` and of
+    ``_solve``, so H, rho, omega are bitwise the unfused ones), the root solve, and its
+    gather row at the final H (r_ij < H_i, ascending) appended to out[o0 : o0 + cap].
+    Results are committed only when the whole group fits (so a group redone in the next
+    wave starts from the same H).  Returns the slots used, -1 (no room) or -2 - nc
+    (candidate buffers too small)."""
+    lo0, lo1, lo2, hi0, hi1, hi2, R = group_box(gs, ge, qpos, qr)
+    nc = group_walk(lo0, lo1, lo2, hi0, hi1, hi2, R, spos, sh, nh, order, nxt, leaf, start,
+                    count, bmin, bmax, box, slack, cj, co)
+    if nc <= -2:
+        return nc
+    L0 = box[0]
+    L1 = box[1]
+    L2 = box[2]
+    perm = np.argsort(co[:nc])
+    for k in range(nc):
+        j = cj[perm[k]]
+        px[k] = spos[j, 0]
+        py[k] = spos[j, 1]
+        pz[k] = spos[j, 2]
+        pm[k] = smass[j]
+        po[k] = order[j]
+    used = 0
+    for k in range(gs, ge):
+        i = act[qrow[k]]
+        q0 = qpos[k, 0]
+        q1 = qpos[k, 1]
+        q2 = qpos[k, 2]
+        ri = qr[k]
+        # r2t: the tree queries' distance (x_j - x_i, floor minimum image)
+        if periodic:
+            for c in range(nc):
+                dx = px[c] - q0
+                dx -= L0 * np.floor(dx / L0 + 0.5) if L0 > 0.0 else 0.0
+                dy = py[c] - q1
+                dy -= L1 * np.floor(dy / L1 + 0.5) if L1 > 0.0 else 0.0
+                dz = pz[c] - q2
+                dz -= L2 * np.floor(dz / L2 + 0.5) if L2 > 0.0 else 0.0
+                r2t[c] = dx * dx + dy * dy + dz * dz
+        else:
+            for c in range(nc):
+                dx = px[c] - q0
+                dy = py[c] - q1
+                dz = pz[c] - q2
+                r2t[c] = dx * dx + dy * dy + dz * dz
+        ri2 = ri * ri
+        m = 0
+        for c in range(nc):
+            r2b[m] = r2t[c]
+            mb[m] = pm[c]
+            cc[m] = c
+            m += r2t[c] < ri2
+        if periodic:   # _solve's distance (x_i - x_j, rint minimum image) for the sums
+            for t in range(m):
+                c = cc[t]
+                dx = min_image(q0 - px[c], L0)
+                dy = min_image(q1 - py[c], L1)
+                dz = min_image(q2 - pz[c], L2)
+                r2b[t] = dx * dx + dy * dy + dz * dz
+        Hw, r_, om, c_, st = _solve_one(r2b, mb, m, mass[i], H[i], ri, etad, ndim, kid, tol,
+                                        max_iter, hmax, adaptive)
+        t0 = k - gs
+        rH[t0] = Hw
+        rr[t0] = r_
+        ro[t0] = om
+        rn[t0] = c_
+        rs[t0] = st
+        rw[t0] = o0 + used
+        rm[t0] = 0
+        if st == ST_MORE:
+            continue
+        Hf = Hw if adaptive else H[i]
+        if used + m > cap:
+            return -1
+        w = o0 + used
+        h2 = Hf * Hf
+        e = 0
+        for t in range(m):
+            c = cc[t]
+            out[w + e] = po[c]
+            e += r2t[c] < h2
+        rm[t0] = e
+        used += e
+    for k in range(gs, ge):
+        a = qrow[k]
+        i = act[a]
+        t0 = k - gs
+        if adaptive:
+            H[i] = rH[t0]
+        if rs[t0] != ST_MORE:
+            rho[i] = rr[t0]
+            omega[i] = ro[t0]
+            nneigh[i] = rn[t0]
+        status[a] = rs[t0]
+        qstart[a] = base + rw[t0]
+        qcnt[a] = rm[t0]
+    return used
+
+
+@njit(cache=True)
+def _cand_bufs(n):
+    """Per-chunk candidate buffers of ``_dens_group`` for n candidates."""
+    return (np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n),
+            np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n),
+            np.empty(n), np.empty(n, dtype=np.int64))
+
+
+@njit(cache=True, parallel=True)
+def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order,
+               nxt, leaf, start, count, bmin, bmax, box, slack, H, etad, ndim, kid, tol,
+               max_iter, hmax, adaptive, rho, omega, nneigh, status, out, cap, base, gnext,
+               ccap, qstart, qcnt):
+    """One wave of the fused gather + solve (scheduling as ``tree._nb_wave``)."""
+    ng = gof.shape[0] - 1
+    periodic = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
+    for c in prange(nchunk):
+        if gnext[c] < 0:
+            continue
+        n = max(ccap[c], 64)
+        cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc = _cand_bufs(n)
+        rH = np.empty(gmax)
+        rr = np.empty(gmax)
+        ro = np.empty(gmax)
+        rn = np.empty(gmax, dtype=np.int64)
+        rs = np.empty(gmax, dtype=np.int64)
+        rw = np.empty(gmax, dtype=np.int64)
+        rm = np.empty(gmax, dtype=np.int64)
+        used = 0
+        p = gnext[c]
+        while True:
+            g, p = wave_next(c, p, B, nchunk, ng)
+            if g < 0:
+                gnext[c] = -1
+                break
+            u = _dens_group(gof[g], gof[g + 1], qpos, qr, qrow, act, mass, spos, smass, sh, nh,
+                            order, nxt, leaf, start, count, bmin, bmax, box, slack, periodic,
+                            H, etad, ndim, kid, tol, max_iter, hmax, adaptive, rho, omega,
+                            nneigh, status, out, c * cap + used, cap - used, qstart, qcnt, base,
+                            cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rH, rr, ro, rn, rs,
+                            rw, rm)
+            if u <= -2:
+                n = max(2 * n, -u)
+                cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc = _cand_bufs(n)
+                continue
+            if u < 0:
+                gnext[c] = p
+                break
+            used += u
+            p += 1
+        ccap[c] = n
+
+
+def _fused_round(tree, pos, mass, H, active, rs, eta, ndim, kid, boxa, tol, max_iter, hmax,
+                 adaptive, rho, omega, nneigh):
+    """Round 0 of the solve fused with the gather (``_dens_wave``).  Returns ``(status,
+    (offsets, idx))``: row a = the gather row at the final H of particle active[a]."""
+    from . import tree as T
+    q = np.ascontiguousarray(pos[active])
+    keys = T._morton_keys(q, tree.ndim, tree.centre[0], float(tree.half[0]))
+    perm = np.argsort(keys, kind="stable").astype(np.int64)
+    qs = np.ascontiguousarray(q[perm])
+    rq = np.ascontiguousarray(np.abs(rs[perm]))
+    gmax = T.GROUP_MAX
+    gof = T._query_groups(qs, rq, gmax)
+    nh = np.zeros(tree.n_nodes)
+    m = active.shape[0]
+    status = np.zeros(m, dtype=np.int64)
+    slack = T.query_slack(tree, qs, boxa)
+    etad = eta ** ndim
+
+    def wave(nchunk, B, buf, cap, base, gnext, ccap, qstart, qcnt):
+        _dens_wave(nchunk, B, gof, gmax, qs, rq, perm, active, mass, tree.spos, tree.smass,
+                   tree.sh, nh, tree.order, tree.next, tree.leaf, tree.start, tree.count,
+                   tree.bmin, tree.bmax, boxa, slack, H, etad, ndim, kid, tol, max_iter, hmax,
+                   adaptive, rho, omega, nneigh, status, buf, cap, base, gnext, ccap, qstart, qcnt)
+    lists = T.run_waves(wave, gof.shape[0] - 1, m, m, "within")
+    return status, lists
 
 
 def _box3(box):
@@ -225,10 +416,18 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
     omega = the ``omega`` keyword (1 if None), nneigh = 0.  The ``rho``/``omega`` keywords
     are used only for those inactive entries.
 
-    ``lists_out`` (a list): receives ``(offsets, idx)``, the candidate lists of the gather
-    (row a: every j within the final H of the a-th solved particle, ascending), when one
-    gather round served every particle, so hydro (``tree.symmetric_from_candidates``) and the
-    time-step limiter (``tree.within_from_candidates``) need no further tree walk.
+    ``lists_out`` (a list): receives ``(offsets, idx)``, the gather rows at the final H
+    (row a: every j with r_ij < H_i of the a-th solved particle i, ascending; exactly
+    ``tree.neighbours_gather(tree, pos, pos[solved], h[solved])``), when one gather round
+    served every particle, so hydro (``tree.symmetric_from_gather``) and the time-step
+    limiter need no further tree walk.
+
+    Round 0 fuses the gather with the solve (``_dens_wave``: one tree walk per group of
+    Morton-consecutive particles, each particle's candidates within ``search_factor * H``
+    solved in place from the group's packed candidates, and its gather row written at the
+    final H); particles whose root lies beyond that radius are re-gathered in later rounds.
+    H, rho, omega and nneigh are bitwise those of the unfused ``gather`` + ``_solve`` path
+    (the ``gather`` hook selects it).
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     mass = np.ascontiguousarray(mass, dtype=np.float64)
@@ -261,11 +460,14 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
         active_idx = np.arange(n, dtype=np.int64)
     if n == 0 or active_idx.shape[0] == 0:
         return H, rho, omega, nneigh
+    fused = gather is None
     if gather is None:
         from .tree import neighbours_gather as _ng
 
         def gather(pos_, q_, r_, b_):
             return _ng(tree, pos_, q_, r_, b_)
+        if tree.n != n:
+            raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
     hmax = float(h_max) if h_max is not None else default_hmax(pos, ndim, boxa)
     per = [boxa[k] for k in range(ndim) if boxa[k] > 0.0]
     periodic_cap = h_max is None and len(per) > 0 and hmax == 0.5 * min(per)
@@ -283,11 +485,17 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
     sf = float(search_factor) if adaptive else 1.0
     for _round in range(max(int(max_iter), 1)):
         rs = np.minimum(H[active] * sf, hmax) if adaptive else H[active].copy()
-        offs, nbr = gather(pos, np.ascontiguousarray(pos[active]), rs, boxa)
-        status = np.zeros(active.shape[0], dtype=np.int64)
-        _solve(active, pos, mass, H, rs, np.asarray(offs, dtype=np.int64),
-               np.asarray(nbr, dtype=np.int64), eta, ndim, kid, boxa, float(tol),
-               int(max_iter), hmax, bool(adaptive), rho, omega, nneigh, status)
+        if fused and _round == 0:
+            # gather and solve in one pass; the lists are the gather rows at the final H
+            status, (offs, nbr) = _fused_round(tree, pos, mass, H, active, rs, eta, ndim, kid,
+                                               boxa, float(tol), int(max_iter), hmax,
+                                               bool(adaptive), rho, omega, nneigh)
+        else:
+            offs, nbr = gather(pos, np.ascontiguousarray(pos[active]), rs, boxa)
+            status = np.zeros(active.shape[0], dtype=np.int64)
+            _solve(active, pos, mass, H, rs, np.asarray(offs, dtype=np.int64),
+                   np.asarray(nbr, dtype=np.int64), eta, ndim, kid, boxa, float(tol),
+                   int(max_iter), hmax, bool(adaptive), rho, omega, nneigh, status)
         if periodic_cap and n >= n_neighbours and np.any(status == ST_CAPPED):
             k = int(active[np.argmax(status == ST_CAPPED)])
             raise ValueError(

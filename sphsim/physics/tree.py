@@ -781,14 +781,9 @@ def _gap(alo, ahi, blo, bhi, L):
     return t if t > 0.0 else 0.0
 
 
-@njit(cache=True, error_model="numpy")
-def _nb_group(gs, ge, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, count, bmin,
-              bmax, box, sym, slack, periodic, out, o0, cap, qstart, qcnt, base,
-              cj, co, px, py, pz, ph, po, ok):
-    """Neighbour lists of the queries gs..ge-1 (one group): one tree walk for the group,
-    candidates packed in ascending original index, then one pass per query with
-    branch-free appends into out[o0 : o0 + cap]. Returns the number of slots used, or -1
-    if the group does not fit (nothing is recorded then)."""
+@njit(cache=True, inline="always")
+def group_box(gs, ge, qpos, qr):
+    """Bounding box (lo0, lo1, lo2, hi0, hi1, hi2) of queries gs..ge-1 and their largest radius."""
     lo0 = qpos[gs, 0]
     lo1 = qpos[gs, 1]
     lo2 = qpos[gs, 2]
@@ -807,10 +802,19 @@ def _nb_group(gs, ge, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, cou
         lo2 = min(lo2, x)
         hi2 = max(hi2, x)
         R = max(R, qr[k])
+    return lo0, lo1, lo2, hi0, hi1, hi2, R
+
+
+@njit(cache=True, error_model="numpy")
+def group_walk(lo0, lo1, lo2, hi0, hi1, hi2, R, spos, sh, nh, order, nxt, leaf, start, count,
+               bmin, bmax, box, slack, cj, co):
+    """One tree walk for a group of queries with bounding box [lo, hi] and largest radius R:
+    the sorted slots cj[:nc] (and original indices co[:nc]) of every particle within
+    max(R, sh_j) + slack of the box (node test: max(R, nh_node)), in tree order.  Returns nc,
+    or -2 - nc if the candidate buffers are too small."""
     L0 = box[0]
     L1 = box[1]
     L2 = box[2]
-    # walk: candidate particles from leaves whose box is within reach of the group box
     nn = nxt.shape[0]
     nd = 0
     nc = 0
@@ -846,6 +850,25 @@ def _nb_group(gs, ge, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, cou
             nd = nxt[nd]
         else:
             nd += 1
+    return nc
+
+
+@njit(cache=True, error_model="numpy")
+def _nb_group(gs, ge, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, count, bmin,
+              bmax, box, sym, slack, periodic, out, o0, cap, qstart, qcnt, base,
+              cj, co, px, py, pz, ph, po, ok):
+    """Neighbour lists of the queries gs..ge-1 (one group): one tree walk for the group,
+    candidates packed in ascending original index, then one pass per query with
+    branch-free appends into out[o0 : o0 + cap]. Returns the number of slots used, or -1
+    if the group does not fit (nothing is recorded then)."""
+    lo0, lo1, lo2, hi0, hi1, hi2, R = group_box(gs, ge, qpos, qr)
+    L0 = box[0]
+    L1 = box[1]
+    L2 = box[2]
+    nc = group_walk(lo0, lo1, lo2, hi0, hi1, hi2, R, spos, sh, nh, order, nxt, leaf, start,
+                    count, bmin, bmax, box, slack, cj, co)
+    if nc <= -2:
+        return nc
     # pack candidates in ascending original index (then every list comes out sorted)
     perm = np.argsort(co[:nc])
     for k in range(nc):
@@ -892,6 +915,21 @@ def _nb_group(gs, ge, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, cou
     return used
 
 
+@njit(cache=True, inline="always")
+def wave_next(c, p, B, nchunk, ng):
+    """(group, position) that chunk c handles next from position p on: chunk c owns the
+    blocks of B consecutive groups c, c + nchunk, c + 2 nchunk, ...; group -1 when done."""
+    while True:
+        blk = c + (p // B) * nchunk
+        g = blk * B + p % B
+        if blk * B >= ng:
+            return -1, p
+        if g >= ng or g >= (blk + 1) * B:
+            p = (p // B + 1) * B
+            continue
+        return g, p
+
+
 @njit(cache=True, parallel=True)
 def _nb_wave(nchunk, B, gof, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, count,
              bmin, bmax, box, sym, slack, out, cap, base, gnext, ccap, qstart, qcnt):
@@ -914,14 +952,10 @@ def _nb_wave(nchunk, B, gof, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, sta
         used = 0
         p = gnext[c]
         while True:
-            blk = c + (p // B) * nchunk
-            g = blk * B + p % B
-            if blk * B >= ng:
+            g, p = wave_next(c, p, B, nchunk, ng)
+            if g < 0:
                 gnext[c] = -1
                 break
-            if g >= ng or g >= (blk + 1) * B:
-                p = (p // B + 1) * B
-                continue
             u = _nb_group(gof[g], gof[g + 1], qpos, qr, qrow, spos, sh, nh, order, nxt, leaf,
                           start, count, bmin, bmax, box, sym, slack, periodic, out,
                           c * cap + used, cap - used, qstart, qcnt, base,
@@ -998,19 +1032,27 @@ def _query_groups(q, r, gmax):
 
 
 GROUP_MAX = 32  # queries per group walk (measured best of 8-64 at N = 1e5)
-_EST = {"gather": 128.0, "sym": 96.0}
+_EST = {"gather": 128.0, "sym": 96.0, "within": 80.0}
 
 
-def _nb_run(tree: Tree, gof, qpos, qr, qrow, sym, nh, boxa, nrows, kind):
-    ng = gof.shape[0] - 1
-    nthreads = get_num_threads()
-    B = 4
-    nblk = (ng + B - 1) // B
-    nchunk = max(1, min(nblk, 8 * nthreads))
+def query_slack(tree: Tree, qpos, boxa) -> float:
+    """Absolute slack added to walk radii (covers round-off of the box gaps)."""
     m = qpos.shape[0]
     scale = max(float(np.abs(tree.bmin[0]).max()), float(np.abs(tree.bmax[0]).max()),
                 float(np.abs(qpos).max()) if m else 0.0, float(boxa.max()))
-    slack = 1e-12 * scale
+    return 1e-12 * scale
+
+
+def run_waves(wave, ngroups, m, nrows, kind):
+    """Drive a grouped query kernel in waves.  ``wave(nchunk, B, buf, cap, base, gnext, ccap,
+    qstart, qcnt)`` (a parallel Numba function with its other arguments bound) appends each
+    group's rows to its chunk's slice of ``buf`` until the slice is full; waves repeat with
+    a doubled slice until every chunk is done.  Returns the CSR ``(offsets, idx)`` of the
+    ``nrows`` rows (row r = the entries recorded at qstart[r], qcnt[r])."""
+    nthreads = get_num_threads()
+    B = 4
+    nblk = (ngroups + B - 1) // B
+    nchunk = max(1, min(nblk, 8 * nthreads))
     cap = int(_EST[kind] * m / nchunk) + 4096
     gnext = np.zeros(nchunk, dtype=np.int64)
     ccap = np.full(nchunk, 1024, dtype=np.int64)
@@ -1020,9 +1062,7 @@ def _nb_run(tree: Tree, gof, qpos, qr, qrow, sym, nh, boxa, nrows, kind):
     base = 0
     while True:
         buf = np.empty(nchunk * cap, dtype=np.int64)
-        _nb_wave(nchunk, B, gof, qpos, qr, qrow, tree.spos, tree.sh, nh, tree.order, tree.next,
-                 tree.leaf, tree.start, tree.count, tree.bmin, tree.bmax, boxa, sym, slack,
-                 buf, cap, base, gnext, ccap, qstart, qcnt)
+        wave(nchunk, B, buf, cap, base, gnext, ccap, qstart, qcnt)
         bufs.append(buf)
         base += buf.shape[0]
         if np.all(gnext < 0):
@@ -1033,6 +1073,16 @@ def _nb_run(tree: Tree, gof, qpos, qr, qrow, sym, nh, boxa, nrows, kind):
     if m:
         _EST[kind] = max(8.0, 1.25 * idx.shape[0] / m)
     return off, idx
+
+
+def _nb_run(tree: Tree, gof, qpos, qr, qrow, sym, nh, boxa, nrows, kind):
+    slack = query_slack(tree, qpos, boxa)
+
+    def wave(nchunk, B, buf, cap, base, gnext, ccap, qstart, qcnt):
+        _nb_wave(nchunk, B, gof, qpos, qr, qrow, tree.spos, tree.sh, nh, tree.order, tree.next,
+                 tree.leaf, tree.start, tree.count, tree.bmin, tree.bmax, boxa, sym, slack,
+                 buf, cap, base, gnext, ccap, qstart, qcnt)
+    return run_waves(wave, gof.shape[0] - 1, qpos.shape[0], nrows, kind)
 
 
 def neighbours_gather(tree: Tree, pos, query_pos, radius, box=None):
@@ -1241,6 +1291,16 @@ def symmetric_from_candidates(pos, h, cand_offs, cand_idx, box=None):
     h = np.ascontiguousarray(h, dtype=np.float64)
     n = h.shape[0]
     goffs, gidx = within_from_candidates(pos, h, np.arange(n, dtype=np.int64), cand_offs, cand_idx, box)
+    return symmetric_from_gather(goffs, gidx)
+
+
+def symmetric_from_gather(goffs, gidx):
+    """``neighbours_symmetric`` rows from the gather rows of every particle (row i: all j,
+    ascending, with r_ij < h_i; e.g. the lists ``density.compute_density`` returns): row i
+    of the result is the sorted union of gather row i and the transpose's row i."""
+    goffs = np.asarray(goffs, dtype=np.int64)
+    gidx = np.asarray(gidx, dtype=np.int64)
+    n = goffs.shape[0] - 1
     toffs, tidx = _transpose(goffs, gidx, n, max(1, min(get_num_threads(), n)))
     ucnt = np.empty(n, dtype=np.int64)
     _union_rows(goffs, gidx, toffs, tidx, goffs, ucnt, True)
