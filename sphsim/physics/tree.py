@@ -853,6 +853,36 @@ def group_walk(lo0, lo1, lo2, hi0, hi1, hi2, R, spos, sh, nh, order, nxt, leaf, 
     return nc
 
 
+@njit(cache=True)
+def sort_candidates(co, cj, nc):
+    """Sort the pairs (co[k], cj[k]), k < nc, by co (distinct original indices) in place.
+    Insertion sort while the input is nearly sorted (the tree order is close to the
+    identity after each Morton reorder: O(nc + inversions)); np.argsort once more than
+    4 nc elements have been moved.  Both give the one ascending order."""
+    moves = 0
+    budget = 4 * nc + 64
+    for k in range(1, nc):
+        v = co[k]
+        if v >= co[k - 1]:
+            continue
+        w = cj[k]
+        m = k - 1
+        while m >= 0 and co[m] > v:
+            co[m + 1] = co[m]
+            cj[m + 1] = cj[m]
+            m -= 1
+        co[m + 1] = v
+        cj[m + 1] = w
+        moves += k - m
+        if moves > budget:
+            perm = np.argsort(co[:nc])
+            c2 = co[:nc][perm]
+            j2 = cj[:nc][perm]
+            co[:nc] = c2
+            cj[:nc] = j2
+            return
+
+
 @njit(cache=True, error_model="numpy")
 def _nb_group(gs, ge, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, count, bmin,
               bmax, box, sym, slack, periodic, out, o0, cap, qstart, qcnt, base,
@@ -870,9 +900,9 @@ def _nb_group(gs, ge, qpos, qr, qrow, spos, sh, nh, order, nxt, leaf, start, cou
     if nc <= -2:
         return nc
     # pack candidates in ascending original index (then every list comes out sorted)
-    perm = np.argsort(co[:nc])
+    sort_candidates(co, cj, nc)
     for k in range(nc):
-        j = cj[perm[k]]
+        j = cj[k]
         px[k] = spos[j, 0]
         py[k] = spos[j, 1]
         pz[k] = spos[j, 2]
