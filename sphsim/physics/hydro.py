@@ -198,6 +198,21 @@ def _dshape(q, ndim, kid):
     return kernel_dshape(q, ndim, kid)
 
 
+@njit(cache=True, inline="always")
+def _dshape_masked(q, ndim, kid):
+    """kernel_dshape(q) for q < 1 and exactly 0.0 for q >= 1, without branches for the
+    cubic spline: both pieces are computed and combined with 0/1 factors (d1 * 1 + d2 * 0
+    = d1 bitwise), so the values are those of ``q < 1 ? _dshape(q) : 0`` while the
+    ~50%-unpredictable q < 0.5 and q < 1 tests cost no mispredicted branches."""
+    if kid == 0:
+        fin = np.float64(q < 1.0)
+        qc = min(q, 1.0)
+        fn = np.float64(qc < 0.5)
+        t = 1.0 - qc
+        return ((-12.0 * qc + 18.0 * qc * qc) * fn + (-6.0 * t * t) * (1.0 - fn)) * fin
+    return kernel_dshape(q, ndim, kid) if q < 1.0 else 0.0
+
+
 @njit(parallel=True, cache=True)
 def _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal):
     """Per-particle inputs of the pair loop in one row (14 doubles, two cache lines), so a
@@ -265,26 +280,24 @@ def _forces_packed(targets, pk, offs, nbr, ndim, kid, box, beta, acc, dudt, vsig
                 continue
             qi = r * ihi
             qj = r * pk[j, 6]
-            Fi = faci * _dshape(qi, ndim, kid) if qi < 1.0 else 0.0
-            Fj = pk[j, 7] * _dshape(qj, ndim, kid) if qj < 1.0 else 0.0
-            if Fi == 0.0 and Fj == 0.0:
-                continue
+            # branch-free (the w < 0 and q tests are unpredictable): 0/1 factors select
+            # the same values as the branches of _forces (x * 1 = x, y + (+-0) = y)
+            Fi = faci * _dshape_masked(qi, ndim, kid)
+            Fj = pk[j, 7] * _dshape_masked(qj, ndim, kid)
+            fon = np.float64((Fi != 0.0) | (Fj != 0.0))   # 0: the pair is skipped
             invr = 1.0 / r
             ex = dx * invr
             ey = dy * invr
             ez = dz * invr
             w = (vxi - pk[j, 3]) * ex + (vyi - pk[j, 4]) * ey + (vzi - pk[j, 5]) * ez
             cbar = 0.5 * (ci + pk[j, 8])
-            vsij = cbar - beta * w if w < 0.0 else cbar
-            if vsij > vs:
-                vs = vsij
-            mj = pk[j, 11]
-            ti = Ai
-            tj = pk[j, 9]
-            if w < 0.0:
-                qf = -0.5 * 0.5 * (ali + pk[j, 12]) * 0.5 * (fbi + pk[j, 13]) * vsij * w
-                ti = Ai + qf * Bi
-                tj = tj + qf * pk[j, 10]
+            fw = np.float64(w < 0.0)
+            vsij = cbar - beta * (w * fw)
+            vs = max(vs, vsij * fon)
+            mj = pk[j, 11] * fon
+            qf = (-0.5 * 0.5 * (ali + pk[j, 12]) * 0.5 * (fbi + pk[j, 13]) * vsij * w) * fw
+            ti = Ai + qf * Bi
+            tj = pk[j, 9] + qf * pk[j, 10]
             g = -mj * (ti * Fi + tj * Fj)
             du += mj * ti * Fi * w
             ax += g * ex
@@ -327,10 +340,11 @@ def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv
                 dy = min_image(dy, box[1])
                 dz = min_image(dz, box[2])
             r = math.sqrt(dx * dx + dy * dy + dz * dz)
-            q = r * ih
-            if q >= 1.0 or r == 0.0:
+            if r == 0.0:
                 continue
-            F = pk[j, 11] * fi * _dshape(q, ndim, kid) / r
+            q = r * ih
+            # q >= 1 gives F = 0 (adds +-0.0: the sums of the branchy loop, bitwise)
+            F = pk[j, 11] * fi * _dshape_masked(q, ndim, kid) / r
             ux = vxi - pk[j, 3]
             uy = vyi - pk[j, 4]
             uz = vzi - pk[j, 5]
