@@ -43,7 +43,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange, get_num_threads
+from numba import njit, prange, get_num_threads, set_num_threads
 
 LEVELS = 21          # Morton levels per key (21 * 3 = 63 bits)
 MAX_DEPTH = 200      # hard cap on total tree depth (termination guarantee)
@@ -546,13 +546,44 @@ def check_finite(name: str, a: np.ndarray) -> None:
             f"{bad.size} bad in total); fix the initial conditions or reduce the time step")
 
 
+SERIAL_BELOW = 131072
+"""Trees of fewer particles are built on one thread: the build's ~15 parallel kernels
+(bounds, keys, gathers, one moment pass per depth level) each cost 15-40 us of thread
+wake-up, more than their work at small N; measured (median, random positions, 2 threads
+vs 1): N = 3000 0.84 vs 0.50 ms, 1e4 2.8 vs 1.8 ms, 4e4 10.3 vs 8.5 ms, 1e5 ~21 ms both,
+3e5 70 vs 78 ms.  Results do not depend on the thread count."""
+
+
+class _one_thread:
+    """Context: Numba's parallel kernels run on the calling thread only (thread-local)."""
+
+    def __init__(self, on: bool):
+        self.on = on
+
+    def __enter__(self):
+        if self.on:
+            self.k = get_num_threads()
+            set_num_threads(1)
+
+    def __exit__(self, *exc):
+        if self.on:
+            set_num_threads(self.k)
+        return False
+
+
 def build_tree(pos, mass, ndim: int, leaf_size: int = 16, hsml=None) -> Tree:
     """Build the Morton-ordered tree of ``pos`` (N, 3) with masses ``mass`` (N,).
 
     ``ndim`` = 3 gives an octree, 2 a quadtree (z ignored, must be 0). ``hsml`` (support
     radius H per particle) is optional: it fills ``sh`` and node ``hmax`` for symmetric
     neighbour queries (see ``tree_set_hmax``). Raises ValueError on NaN/inf input.
+    Below ``SERIAL_BELOW`` particles the build runs on one thread.
     """
+    with _one_thread(np.shape(pos)[0] < SERIAL_BELOW):
+        return _build_tree(pos, mass, ndim, leaf_size, hsml)
+
+
+def _build_tree(pos, mass, ndim, leaf_size, hsml) -> Tree:
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     if pos.ndim != 2 or pos.shape[1] != 3:
         raise ValueError(f"pos must have shape (N, 3), got {pos.shape}")
@@ -619,8 +650,9 @@ def tree_set_hmax(tree: Tree, h) -> Tree:
     Updates ``tree.sh`` and ``tree.hmax`` in place and returns the tree.
     """
     h = np.ascontiguousarray(np.broadcast_to(np.asarray(h, dtype=np.float64), (tree.n,)))
-    tree.sh[:] = _gather(h, tree.order)
-    tree.hmax[:] = node_max(tree, tree.sh)
+    with _one_thread(tree.n < SERIAL_BELOW // 4):   # 3000: 0.056 -> 0.021 ms; 1e5: 0.42-0.51 vs 0.58-0.60 ms
+        tree.sh[:] = _gather(h, tree.order)
+        tree.hmax[:] = node_max(tree, tree.sh)
     return tree
 
 
