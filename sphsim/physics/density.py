@@ -13,10 +13,12 @@ i.e. the root of  f(H) = rho_sum(H) - m_i (eta / H)^d,  with Newton-Raphson
     Omega_i = 1 - (dH_i/drho_i) sum_j m_j dW_ij(H_i)/dH_i
             = 1 + H_i / (d rho_i) sum_j m_j dW_ij/dH,   dW/dH = -(d w + q w') / H^(d+1).
 
-Neighbour candidates come from the tree (``neighbours_gather``) within
-``search_factor * H`` of each particle; a particle whose root lies beyond its candidate
-radius is re-gathered with a larger radius in the next round (rounds are over *sets* of
-particles, never Python loops over particles).
+Neighbour candidates come from the tree within ``search_factor * H`` of each particle:
+in the first round from a walk fused with the solve (``_dens_wave``: one walk per group of
+Morton-consecutive particles, solved in place; the kernel sums run branch-free), later
+from ``neighbours_gather``; a particle whose root lies beyond its candidate radius is
+re-gathered with a larger radius in the next round (rounds are over *sets* of particles,
+never Python loops over particles).
 
 Edge cases: a particle with fewer neighbours than asked (isolated; e.g. N = 1) has no root
 below ``h_max``; its H is capped at ``h_max`` (default: twice the extent of the particle
