@@ -135,6 +135,8 @@ class IntegratorCfg(_M):
     limiter: bool = Field(True, description="individual steps: Saitoh & Makino (2009) limiter, steps <= 4x neighbours'")
     wakeup: bool = Field(True, description="individual steps (with limiter): wake a particle whose neighbour's new step is "
                          "4x shorter than its own (Saitoh & Makino 2009; kick corrected as Durier & Dalla Vecchia 2012)")
+    predict: bool = Field(True, description="individual steps: inactive neighbours enter with h and rho predicted "
+                          "from div v since their last force evaluation (GADGET-2's drift)")
     reorder: bool = Field(True, description="put the gas in Morton (tree) order after every step or block, so "
                           "neighbours are close in memory (faster; particle order in snapshots changes, ids do not)")
 
@@ -329,6 +331,24 @@ def physics_hash(cfg: dict) -> str:
     """Hash of everything that must match for an exact resume (all but time.t_end and output.*)."""
     c = {k: v for k, v in cfg.items() if k not in ("output", "time", "description")}
     return hashlib.sha256(yaml.safe_dump(c, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# keys added after runs were made with an earlier sphsim, with the value that reproduces
+# the behaviour of those runs: a resumed old run continues with the physics it started with
+LEGACY_VALUES = {"integrator.predict": False}
+
+
+def fill_legacy(old: dict, new: dict) -> list[str]:
+    """For each key of ``LEGACY_VALUES`` missing from an old run's config ``old``, set it in
+    both configs to its legacy value (in place).  Returns the keys filled."""
+    filled = []
+    for key, val in LEGACY_VALUES.items():
+        sec, name = key.split(".")
+        if isinstance(old.get(sec), dict) and name not in old[sec]:
+            old[sec][name] = val
+            new.setdefault(sec, {})[name] = val
+            filled.append(key)
+    return filled
 
 
 def resume_mismatch(old: dict, new: dict, prefix: str = "") -> Optional[str]:

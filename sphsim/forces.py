@@ -122,15 +122,17 @@ class ForceCalculator:
         return 1.5 * gas.P / np.maximum(gas.rho, 1e-300)
 
     # ------------------------------------------------------------------------------
-    def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None, active=None) -> None:
+    def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None, active=None, since=None) -> None:
         """Fill gas.acc, gas.dudt, gas.pot (+ rho, h, P, cs, omega, vsig, divv) and sinks.acc/pot.
 
         ``vel`` and ``u`` are the predicted velocities and energies at the force time
         (defaults: the stored ones).  With a boolean ``active`` mask (individual time steps)
         only the active particles' values are replaced; the others keep their last ones, and
-        the gravity walk is done for active targets only."""
+        the gravity walk is done for active targets only; ``since`` (time since each
+        particle's last force evaluation) lets the inactive particles' h and rho be predicted
+        (``_compute_active``)."""
         if active is not None and not np.all(active):
-            self._compute_active(gas, sinks, vel, u, active)
+            self._compute_active(gas, sinks, vel, u, active, since)
             return
         import time as _t
         vel = gas.vel if vel is None else vel
@@ -273,10 +275,24 @@ class ForceCalculator:
 
     stored_balsara = True
 
-    def _compute_active(self, gas, sinks, vel, u, active):
+    def _compute_active(self, gas, sinks, vel, u, active, since=None):
         """Forces for the active subset (density, hydro and the gravity walk run for the active
-        particles only, against all particles); results are merged into ``gas``."""
+        particles only, against all particles); results are merged into ``gas``.
+
+        The inactive particles enter as neighbours with their smoothing length and density
+        predicted from their last evaluation, a time ``since`` ago, by the continuity
+        equation (Springel 2005, sec. 5; GADGET-2's drift):
+
+            rho_j(t) = rho_j exp(-(div v)_j dt),   h_j(t) = h_j exp((div v)_j dt / ndim),
+
+        (the exponent capped at +-1), so their pressure P(rho_j, u_j) and kernel follow the
+        flow to first order instead of lagging by a step; their stored values are untouched."""
         scratch = gas.copy()
+        if since is not None and self.hydro and gas.n:
+            ina = ~active
+            x = np.clip(gas.divv[ina] * since[ina], -1.0, 1.0)
+            scratch.rho[ina] = gas.rho[ina] * np.exp(-x)
+            scratch.h[ina] = gas.h[ina] * np.exp(x / self.ndim)
         self._gactive = active
         try:
             self.compute(scratch, sinks, vel=vel, u=u)

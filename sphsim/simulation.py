@@ -21,7 +21,7 @@ import numpy as np
 import yaml
 
 from sphsim import integrate
-from sphsim.config import ConfigError, dump_yaml, physics_hash, resume_mismatch
+from sphsim.config import ConfigError, dump_yaml, fill_legacy, physics_hash, resume_mismatch
 from sphsim.forces import ForceCalculator
 from sphsim.io import checkpoint as ckpt
 from sphsim.io.diagnostics import DiagnosticsWriter, conserved
@@ -99,6 +99,10 @@ class Simulation:
                 raise ConfigError(f"--resume: '{d}' holds no run (no config.yaml); start it without --resume")
             with open(os.path.join(d, "config.yaml")) as f:
                 old = yaml.safe_load(f)
+            self._legacy = fill_legacy(old, self.cfg)
+            if self._legacy:   # the run predates these keys: it continues as it started
+                self.config_yaml = dump_yaml(self.cfg)
+                self.phash = physics_hash(self.cfg)
             key = resume_mismatch(old, self.cfg)
             if key is not None:
                 raise ConfigError(f"--resume: key '{key}' differs from the run in '{d}' "
@@ -182,6 +186,12 @@ class Simulation:
         self.e0 = None
         self.wall_before = 0.0
         self.updates = 0
+        # criterion bound: the particle updates a scheme advancing every particle with exactly
+        # its own criterion step (no power-of-two rounding, no limiter) would need over the
+        # same steps, sum over steps of L / dt_i (a diagnostic; docs/performance.md, #8)
+        self.updates_bound = 0.0
+        self._bound_updates0 = 0  # updates before the bound was counted (old checkpoints)
+        self._dts_last = None
         self.woken = 0  # particles woken by the time-step limiter (this process)
         self.resumed = False
 
@@ -200,6 +210,9 @@ class Simulation:
         self.t, self.t_start, self.step = sc["t"], sc["t_start"], sc["step"]
         self.snap_index, self.dt_last, self.next_id = sc["snap_index"], sc["dt_last"], sc["next_id"]
         self.e0, self.wall_before, self.updates = sc["e0"], sc["wall"], sc.get("updates", 0)
+        # checkpoints from before the bound existed: count it from this resume on
+        self.updates_bound = float(sc.get("updates_bound", 0.0))
+        self._bound_updates0 = int(sc.get("updates_bound_from", 0)) if "updates_bound" in sc else self.updates
         self.box = np.array(sc["box"])
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = sc["rng"]
@@ -225,7 +238,8 @@ class Simulation:
     def write_checkpoint(self) -> str:
         sc = dict(t=self.t, t_start=self.t_start, step=self.step, snap_index=self.snap_index,
                   dt_last=self.dt_last, next_id=self.next_id, e0=self.e0, wall=self.wall(),
-                  updates=self.updates, box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
+                  updates=self.updates, updates_bound=self.updates_bound,
+                  updates_bound_from=self._bound_updates0, box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
         self.diag.flush()
         p = ckpt.write_checkpoint(self.ckpt_dir, self.step, self.gas, self.sinks, sc, self.config_yaml)
         self._last_ckpt_wall = _time.perf_counter()
@@ -273,8 +287,8 @@ class Simulation:
                                  f"viscosity (physics.viscosity.alpha).")
 
     # ------------------------------------------------------------------ stepping
-    def compute_forces(self, vel=None, u=None, active=None) -> None:
-        self.forces.compute(self.gas, self.sinks, vel=vel, u=u, active=active)
+    def compute_forces(self, vel=None, u=None, active=None, since=None) -> None:
+        self.forces.compute(self.gas, self.sinks, vel=vel, u=u, active=active, since=since)
 
     def choose_dt(self) -> float:
         ic = self.cfg["integrator"]
@@ -282,6 +296,7 @@ class Simulation:
         dts = integrate.particle_timesteps(self.gas, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
                                                self.forces.gravity)
         dt = float(dts.min()) if self.gas.n else np.inf
+        self._dts_last = dts
         self._dt_argmin = int(np.argmin(dts)) if self.gas.n else -1
         if self.sinks.n:
             dt = min(dt, float(integrate.sink_timesteps(self.sinks, ic["eta_accel"]).min()))
@@ -329,6 +344,9 @@ class Simulation:
         self.step += 1
         self.dt_last = dt
         self.updates += g.n
+        if self._dts_last is not None and self._dts_last.shape[0] == g.n:
+            self.updates_bound += _bound_sum(dt, self._dts_last)
+        self._dts_last = None
         t_int += _time.perf_counter() - t1
         self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + t_int
         self._apply_sinks()
@@ -339,7 +357,8 @@ class Simulation:
         """One block of individual power-of-two time steps (KDK; Springel 2005 sec. 5, Quinn
         et al. 1997).  Starts and ends with every particle synchronised.  Each particle i has a
         rung r_i and step block_dt / 2^r_i; at each substep all particles are drifted, the ones
-        whose step ends ('active') get new forces (density, hydro, gravity for active targets),
+        whose step ends ('active') get new forces (density, hydro, gravity for active targets;
+        the inactive neighbours enter with predicted v, u, and h and rho from div v),
         their closing half kick, a new rung (longer steps only where the new step stays aligned;
         Saitoh & Makino 2009 limiter) and their opening half kick."""
         ic = self.cfg["integrator"]
@@ -357,6 +376,7 @@ class Simulation:
         rung = integrate.rungs_for(dts, block_dt, R, int(ic["min_rung"]))
         rung = self._limit(rung, np.arange(g.n))
         length = np.left_shift(np.int64(1), (R - rung)).astype(np.int64)
+        bound = _bound_sum(length * tau, dts)
         tbeg = np.zeros(g.n, dtype=np.int64)
         ssteps = integrate.sink_timesteps(self.sinks, ic["eta_accel"]) if self.sinks.n else None
         sink_len = nt if ssteps is None else int(1 << (R - int(integrate.rungs_for(
@@ -385,7 +405,8 @@ class Simulation:
             vpred = g.vel + since_mid[:, None] * g.acc
             upred = np.maximum(g.u + since_mid * g.dudt, 0.0) if hyd_u else g.u
             self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
-            self.compute_forces(vel=vpred, u=upred, active=None if active.all() else active)
+            self.compute_forces(vel=vpred, u=upred, active=None if active.all() else active,
+                                since=(nxt - tbeg) * tau if ic["predict"] else None)
             t1 = _time.perf_counter()
             half = 0.5 * length * tau
             integrate.kick_active(g.vel, g.acc, half, active, nd)
@@ -428,6 +449,7 @@ class Simulation:
                 lists = self._neighbour_lists(idx)
                 rung = self._limit(rung, idx, lists)
                 length[idx] = np.left_shift(np.int64(1), (R - rung[idx]))
+                bound += _bound_sum(length[idx] * tau, dts[idx])
                 if ic["wakeup"] and lists is not None:
                     self.woken += integrate.wake_up(rung, length, tbeg, idx, active, lists, nxt, R, tau,
                                                     g.vel, g.acc, g.u if hyd_u else None, g.dudt, nd)
@@ -447,6 +469,7 @@ class Simulation:
         self.step += 1
         self.dt_last = block_dt
         self.updates += upd
+        self.updates_bound += bound
         self._block_info = (upd, nsub, int(rung.max()) if g.n else 0)
         self._apply_sinks()
         self._reorder()
@@ -601,6 +624,9 @@ class Simulation:
             self.diag.write(self.diagnostics_row(0.0))
         else:
             self.log(f"resumed from step {self.step}, t = {self.t:.6g}")
+            for key in getattr(self, "_legacy", []):
+                self.log(f"note: the run predates {key}; it continues with {key} = "
+                         f"{self._get(self.cfg, key)!r}, as it started")
             self.compute_forces_if_needed()
         prog = self._progress(t_end)
         code, msg = 0, ""
@@ -663,6 +689,11 @@ class Simulation:
                 prog.stop()
         path = self.write_checkpoint()
         self.log(msg + f"; checkpoint {os.path.relpath(path, self.outdir)}; wall {self.wall():.1f} s")
+        upd = self.updates - self._bound_updates0
+        if upd and self.updates_bound > 0:
+            since = " since the resume" if self._bound_updates0 else ""
+            self.log(f"particle updates{since} {upd:,}; criterion bound {self.updates_bound:,.0f} (every particle "
+                     f"at exactly its own step: {upd / self.updates_bound:.2f}x fewer)")
         return RunResult(code, msg, self.step, self.t)
 
     def check_physical_or_stop(self) -> None:
@@ -708,6 +739,14 @@ class Simulation:
             orig_update(task, **kw)
         prog.update = update
         return prog
+
+
+def _bound_sum(steps, dts) -> float:
+    """sum_i min(L_i / dt_i, 1): the fraction of its own criterion step dt_i that each step
+    L_i covers (1 for particles without a finite criterion)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(np.isfinite(dts) & (dts > 0), np.asarray(steps, dtype=np.float64) / dts, 1.0)
+    return float(np.sum(np.minimum(f, 1.0)))
 
 
 class _Rate:

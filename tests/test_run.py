@@ -113,6 +113,29 @@ def test_resume_is_bitwise_with_individual_steps(tmp_path, cli):
     assert diag_equal(ref, out) == len(d["step"])
 
 
+def test_resume_of_a_run_that_predates_a_key_continues_as_it_started(tmp_path, cli):
+    """A run made before integrator.predict existed (its config.yaml lacks the key) resumes
+    with the legacy value (no prediction) and ends bitwise on the uninterrupted such run."""
+    import yaml
+    base = ["--quiet", "--set", "initial_conditions.n_particles=600", "--set", "time.t_end=0.6",
+            "--set", "output.snapshot_dt=0.15", "--set", "integrator.timesteps=individual"]
+    cfg = f"{ROOT}/configs/evrard.yaml"
+    ref, out = str(tmp_path / "ref"), str(tmp_path / "run")
+    r = cli("run", cfg, "--out", ref, *base, "--set", "integrator.predict=false")
+    assert r.returncode == 0, r.stderr
+    r = cli("run", cfg, "--out", out, *base, "--set", "integrator.predict=false", "--max-steps", "2")
+    assert r.returncode == 0, r.stderr
+    path = os.path.join(out, "config.yaml")
+    old = yaml.safe_load(open(path))
+    del old["integrator"]["predict"]
+    yaml.safe_dump(old, open(path, "w"))
+    r = cli("run", cfg, "--out", out, *base, "--resume")
+    assert r.returncode == 0, r.stderr
+    assert "predates integrator.predict" in open(os.path.join(out, "log.txt")).read()
+    assert yaml.safe_load(open(path))["integrator"]["predict"] is False
+    assert snapshots_equal(ref, out) == 5
+
+
 def test_max_steps_zero_writes_initial_snapshot(tmp_path, cli):
     cfg = write_yaml(tmp_path / "s.yaml", SCENE)
     r = cli("run", cfg, "--out", str(tmp_path / "r"), "--quiet", "--max-steps", "0")

@@ -33,6 +33,19 @@ def test_all_on_smallest_rung_equals_global(tmp_path, cli):
         assert np.max(np.abs(x - y)) <= 1e-13 * max(np.max(np.abs(x)), 1.0), f
     d = read_diagnostics(str(tmp_path / "i/diagnostics.csv"))
     assert list(d["n_substeps"][1:]) == [4, 4] and list(d["max_rung"][1:]) == [2, 2]
+    # the criterion bound (sum of L / dt_i over every update) is the same for both schemes
+    ug, bg = _bound(tmp_path / "g")
+    ui, bi = _bound(tmp_path / "i")
+    assert ug == ui == 8 * 300
+    assert bi == pytest.approx(bg, abs=1.0) and 0 < bg < ug
+
+
+def _bound(run):
+    """(updates, criterion bound) from the last line of a run's log."""
+    import re
+    line = [x for x in open(run / "log.txt") if "criterion bound" in x][-1]
+    m = re.search(r"particle updates ([\d,]+); criterion bound ([\d,]+)", line)
+    return int(m.group(1).replace(",", "")), float(m.group(2).replace(",", ""))
 
 
 def test_rungs_for_power_of_two():
@@ -66,12 +79,17 @@ def test_individual_steps_save_updates_on_condensed_cloud(tmp_path, cli):
     assert i["max_rung"].max() >= 2                      # a real hierarchy was used
     assert i["n_active"][1:].sum() < 0.9 * g["n_active"][1:].sum()   # Evrard before t = 0.8: dt range ~ 2-4x
     assert i["energy_error"][-1] < 1e-2
+    ug, bg = _bound(tmp_path / "g")
+    ui, bi = _bound(tmp_path / "i")
+    print(f"updates global {ug} individual {ui}; criterion bound {bg:.0f} / {bi:.0f}")
+    assert bi < ui and bg < ug
+    assert abs(bi / bg - 1) < 0.05   # a property of the trajectory, not of the scheme
 
 
 def test_sedov_keeps_accuracy_with_individual_steps(tmp_path):
     """A point blast is the case block steps are for (hot centre, cold ambient gas): the
     individual-step run keeps the Sedov-Taylor shock radius and energy conservation of the
-    global run with far fewer particle updates (measured: 4.8x fewer at N = 4000)."""
+    global run with far fewer particle updates (measured: 4.5x fewer at N = 4000)."""
     import sys
     sys.path.insert(0, __import__("os").path.dirname(__file__))
     from test_validation_hydro import _check_sedov, _run
@@ -92,10 +110,12 @@ def test_sedov_keeps_accuracy_with_individual_steps(tmp_path):
         assert abs(rs / rex - 1) < 0.12 and de < 1e-3
         assert abs(rs / rs_g - 1) < 0.02
     assert upd_i < 0.5 * upd_g
-    # the wake-up (default) keeps energy 4-5x better than the limiter alone (measured
-    # 1.8e-5 / 2.8e-5 vs 1.6e-4 / 1.1e-4 at t = 0.015 / 0.03), for ~6% more updates
+    # the wake-up (default) keeps energy better than the limiter alone, for ~6% more updates
+    # (measured with the h, rho prediction of inactive neighbours: 1.5e-4 / 2.2e-4 vs
+    # 3.1e-4 / 3.9e-4 at t = 0.015 / 0.03; without the prediction 1.1e-4 / 6.2e-5 vs
+    # 2.8e-4 / 2.3e-4; the global run 6.2e-4 / 6.7e-4)
     res_n, upd_n = out["individual_nowake"]
-    assert all(a[3] < 0.5 * b[3] for a, b in zip(res_i, res_n)), (res_i, res_n)
+    assert all(a[3] < 0.75 * b[3] for a, b in zip(res_i, res_n)), (res_i, res_n)
     assert upd_n < upd_i < 1.2 * upd_n
 
 
@@ -155,3 +175,26 @@ def test_evrard_energy_with_individual_steps(tmp_path, cli):
     assert d["time"][-1] == pytest.approx(3.0)
     assert np.max(np.abs(d["energy_error"])) < 1e-2
     assert d["max_rung"].max() >= 3 and d["n_active"][1:].sum() < 0.7 * 1e4 * 780
+
+
+def test_predicted_neighbours_make_individual_steps_second_order(tmp_path, cli):
+    """Inactive neighbours enter the active particles' hydro with h and rho predicted from
+    div v (integrator.predict): the Evrard collapse (N = 2000, to t = 0.8, blocks of 0.4)
+    then conserves energy to second order in the step (halving every step: measured
+    7.7e-4 -> 1.1e-4), while stale h and rho give a first-order error (2.5e-3 -> 9.3e-4)."""
+    from tests.conftest import ROOT
+    cfg = f"{ROOT}/configs/evrard.yaml"
+    base = ["--quiet", "--set", "initial_conditions.n_particles=2000", "--set", "time.t_end=0.8",
+            "--set", "output.snapshot_dt=0.4", "--set", "integrator.timesteps=individual"]
+    half = ["--set", "integrator.courant=0.15", "--set", "integrator.eta_accel=0.0125"]
+    err = {}
+    for name, extra in (("pred", []), ("pred_half", half), ("stale", ["--set", "integrator.predict=false"]),
+                        ("stale_half", half + ["--set", "integrator.predict=false"])):
+        r = cli("run", cfg, "--out", str(tmp_path / name), *base, *extra)
+        assert r.returncode == 0, r.stderr
+        err[name] = read_diagnostics(str(tmp_path / name / "diagnostics.csv"))["energy_error"][-1]
+    print(err)
+    assert err["pred"] < 1.5e-3
+    assert err["pred_half"] < err["pred"] / 3.5           # second order: 4x
+    assert err["stale"] > 2 * err["pred"]
+    assert err["stale_half"] > err["stale"] / 3.0          # about first order without it
