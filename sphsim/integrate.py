@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from sphsim.physics.parallel import SMALL_ELEMENTWISE, one_thread
+
 
 @njit(cache=True, parallel=True)
 def _particle_dt(h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic, use_grav):
@@ -49,8 +51,9 @@ def particle_timesteps(gas, courant, eta, soft, use_hydro, adiabatic, use_grav=F
     """Per-particle step from the Courant, acceleration and energy criteria (array of length N).
 
     ``soft``: Plummer-equivalent softening per particle (used when ``use_grav`` or no hydro)."""
-    return _particle_dt(gas.h, gas.vsig, gas.acc, gas.u, gas.dudt, soft, float(courant), float(eta),
-                        bool(use_hydro), bool(adiabatic), bool(use_grav))
+    with one_thread(gas.h.shape[0] < SMALL_ELEMENTWISE):
+        return _particle_dt(gas.h, gas.vsig, gas.acc, gas.u, gas.dudt, soft, float(courant), float(eta),
+                            bool(use_hydro), bool(adiabatic), bool(use_grav))
 
 
 def sink_timesteps(sinks, eta):
@@ -63,7 +66,7 @@ def sink_timesteps(sinks, eta):
 
 
 @njit(cache=True, parallel=True)
-def kick(vel, acc, dt, ndim):
+def _kick(vel, acc, dt, ndim):
     n = vel.shape[0]
     for i in prange(n):
         for d in range(ndim):
@@ -71,7 +74,7 @@ def kick(vel, acc, dt, ndim):
 
 
 @njit(cache=True, parallel=True)
-def drift(pos, vel, dt, ndim):
+def _drift(pos, vel, dt, ndim):
     n = pos.shape[0]
     for i in prange(n):
         for d in range(ndim):
@@ -79,7 +82,7 @@ def drift(pos, vel, dt, ndim):
 
 
 @njit(cache=True, parallel=True)
-def wrap_periodic(pos, box):
+def _wrap_periodic(pos, box):
     """Map positions into [-L/2, L/2) on periodic axes (box[d] > 0)."""
     n = pos.shape[0]
     for i in prange(n):
@@ -93,13 +96,38 @@ def wrap_periodic(pos, box):
 
 # ------------------------------------------------------------------ individual (block) steps
 @njit(cache=True, parallel=True)
-def kick_active(vel, acc, dt, active, ndim):
+def _kick_active(vel, acc, dt, active, ndim):
     """v_i += dt_i a_i for the active particles (per-particle step dt_i)."""
     n = vel.shape[0]
     for i in prange(n):
         if active[i]:
             for d in range(ndim):
                 vel[i, d] += dt[i] * acc[i, d]
+
+
+# element-wise passes: on one thread below SMALL_ELEMENTWISE particles (physics.parallel)
+def kick(vel, acc, dt, ndim):
+    """v += dt a (all particles)."""
+    with one_thread(vel.shape[0] < SMALL_ELEMENTWISE):
+        _kick(vel, acc, dt, ndim)
+
+
+def drift(pos, vel, dt, ndim):
+    """x += dt v (all particles)."""
+    with one_thread(pos.shape[0] < SMALL_ELEMENTWISE):
+        _drift(pos, vel, dt, ndim)
+
+
+def wrap_periodic(pos, box):
+    """Map positions into [-L/2, L/2) on periodic axes (box[d] > 0)."""
+    with one_thread(pos.shape[0] < SMALL_ELEMENTWISE):
+        _wrap_periodic(pos, box)
+
+
+def kick_active(vel, acc, dt, active, ndim):
+    """v_i += dt_i a_i for the active particles (per-particle step dt_i)."""
+    with one_thread(vel.shape[0] < SMALL_ELEMENTWISE):
+        _kick_active(vel, acc, dt, active, ndim)
 
 
 def rungs_for(dts, block_dt, max_rung, min_rung=0):
@@ -134,7 +162,8 @@ def limit_rungs(rung, query, offs, idx, max_jump=2, passes=2):
     rung = rung.copy()
     out = np.empty(query.shape[0], dtype=np.int64)
     for _ in range(passes):
-        _limit_pass(rung, offs, idx, query, out, max_jump)
+        with one_thread(query.shape[0] < SMALL_ELEMENTWISE):
+            _limit_pass(rung, offs, idx, query, out, max_jump)
         if np.array_equal(out, rung[query]):
             break
         rung[query] = out

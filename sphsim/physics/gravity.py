@@ -50,6 +50,7 @@ import numpy as np
 import numba
 from numba import njit, prange, get_num_threads
 
+from .parallel import SMALL_ELEMENTWISE, one_thread
 from .tree import Tree, build_tree, check_finite, node_max, _gather
 
 # the only fast-math flag used: fused multiply-add contraction (fewer roundings, ~7% faster
@@ -782,6 +783,13 @@ def gravity_tree_at(tree: Tree, pos, mass, eps, points, eps_points, G: float, th
                     multipole: int = 2):
     """Tree gravity ``(acc (M, 3), pot (M,))`` of the tree's particles at arbitrary points
     (e.g. sinks); pair softening max(eps_j, eps_point)."""
+    # a few points (the sinks) in a small tree: one thread (physics.parallel; 902 calls
+    # at N ~ 3000 took 0.97 ms each on 2 threads, mostly waiting for the woken worker)
+    with one_thread(tree.n < 4 * SMALL_ELEMENTWISE and np.shape(points)[0] < 64):
+        return _gravity_tree_at(tree, pos, mass, eps, points, eps_points, G, theta, multipole)
+
+
+def _gravity_tree_at(tree, pos, mass, eps, points, eps_points, G, theta, multipole):
     _check_theta(theta, multipole)
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     check_finite("points", pts)
@@ -824,7 +832,8 @@ def gravity_direct_at(pos, mass, eps, points, eps_points, G: float):
     check_finite("points", pts)
     e = _check_eps(eps, pos.shape[0])
     pe = _check_eps(eps_points, pts.shape[0], "eps_points")
-    return _direct(pos, mass, e, pts, pe, np.full(pts.shape[0], -1, dtype=np.int64), float(G))
+    with one_thread(pos.shape[0] * pts.shape[0] < 4 * SMALL_ELEMENTWISE):
+        return _direct(pos, mass, e, pts, pe, np.full(pts.shape[0], -1, dtype=np.int64), float(G))
 
 
 def gravity(pos, mass, eps, G: float, ndim: int = 3, theta: float = 0.7, multipole: int = 2,

@@ -43,7 +43,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange, get_num_threads, set_num_threads
+from numba import njit, prange, get_num_threads
+
+from .parallel import one_thread
 
 LEVELS = 21          # Morton levels per key (21 * 3 = 63 bits)
 MAX_DEPTH = 200      # hard cap on total tree depth (termination guarantee)
@@ -554,21 +556,7 @@ vs 1): N = 3000 0.84 vs 0.50 ms, 1e4 2.8 vs 1.8 ms, 4e4 10.3 vs 8.5 ms, 1e5 ~21 
 3e5 70 vs 78 ms.  Results do not depend on the thread count."""
 
 
-class _one_thread:
-    """Context: Numba's parallel kernels run on the calling thread only (thread-local)."""
-
-    def __init__(self, on: bool):
-        self.on = on
-
-    def __enter__(self):
-        if self.on:
-            self.k = get_num_threads()
-            set_num_threads(1)
-
-    def __exit__(self, *exc):
-        if self.on:
-            set_num_threads(self.k)
-        return False
+_one_thread = one_thread  # (moved to physics.parallel)
 
 
 def build_tree(pos, mass, ndim: int, leaf_size: int = 16, hsml=None) -> Tree:

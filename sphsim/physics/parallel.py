@@ -1,0 +1,32 @@
+"""Thread-count control for small work.
+
+Numba's parallel kernels run on an OpenMP thread pool; with ``OMP_WAIT_POLICY=PASSIVE``
+(set by ``sphsim/__init__``) each parallel call wakes the sleeping worker, which costs
+15-40 us, more than the work of an element-wise pass over a few thousand particles (at
+N = 3000, 2 threads vs 1: a kick 48 vs 6.5 us, a drift 51 vs 10 us, the step criteria 63 vs
+31 us; docs/performance.md).  Callers run such calls on the calling thread only.  Results
+never depend on the thread count (no reductions across threads), so this changes no result.
+"""
+from __future__ import annotations
+
+from numba import get_num_threads, set_num_threads
+
+SMALL_ELEMENTWISE = 16384
+"""Element-wise passes over fewer particles than this run on one thread."""
+
+
+class one_thread:
+    """Context: Numba's parallel kernels run on the calling thread only (thread-local)."""
+
+    def __init__(self, on: bool):
+        self.on = on
+
+    def __enter__(self):
+        if self.on:
+            self.k = get_num_threads()
+            set_num_threads(1)
+
+    def __exit__(self, *exc):
+        if self.on:
+            set_num_threads(self.k)
+        return False
