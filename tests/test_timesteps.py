@@ -165,8 +165,9 @@ def test_wake_up_shortens_step_and_corrects_kick():
 @pytest.mark.slow
 def test_evrard_energy_with_individual_steps(tmp_path, cli):
     """Issue 8: Evrard collapse, N = 1e4, to t = 3 with individual steps: total energy within
-    1% (measured max abs(dE/E) = 7.95e-3 at t = 3 with 4.1e6 particle updates, vs 1.8e-4 and
-    7.8e6 updates with global steps; ~4.5 CPU min)."""
+    1% (measured max abs(dE/E) = 2.0e-3 with 4.1e6 particle updates, 7.95e-3 before the
+    inactive neighbours' h and rho were predicted, vs 1.8e-4 and 7.8e6 updates with global
+    steps; ~2.2 CPU min)."""
     from tests.conftest import ROOT
     r = cli("run", f"{ROOT}/configs/evrard.yaml", "--out", str(tmp_path / "e"), "--quiet",
             "--set", "integrator.timesteps=individual", "--set", "time.t_end=3.0", timeout=3000)
