@@ -556,9 +556,6 @@ vs 1): N = 3000 0.84 vs 0.50 ms, 1e4 2.8 vs 1.8 ms, 4e4 10.3 vs 8.5 ms, 1e5 ~21 
 3e5 70 vs 78 ms.  Results do not depend on the thread count."""
 
 
-_one_thread = one_thread  # (moved to physics.parallel)
-
-
 def build_tree(pos, mass, ndim: int, leaf_size: int = 16, hsml=None) -> Tree:
     """Build the Morton-ordered tree of ``pos`` (N, 3) with masses ``mass`` (N,).
 
@@ -567,7 +564,7 @@ def build_tree(pos, mass, ndim: int, leaf_size: int = 16, hsml=None) -> Tree:
     neighbour queries (see ``tree_set_hmax``). Raises ValueError on NaN/inf input.
     Below ``SERIAL_BELOW`` particles the build runs on one thread.
     """
-    with _one_thread(np.shape(pos)[0] < SERIAL_BELOW):
+    with one_thread(np.shape(pos)[0] < SERIAL_BELOW):
         return _build_tree(pos, mass, ndim, leaf_size, hsml)
 
 
@@ -638,7 +635,7 @@ def tree_set_hmax(tree: Tree, h) -> Tree:
     Updates ``tree.sh`` and ``tree.hmax`` in place and returns the tree.
     """
     h = np.ascontiguousarray(np.broadcast_to(np.asarray(h, dtype=np.float64), (tree.n,)))
-    with _one_thread(tree.n < SERIAL_BELOW // 4):   # 3000: 0.056 -> 0.021 ms; 1e5: 0.42-0.51 vs 0.58-0.60 ms
+    with one_thread(tree.n < SERIAL_BELOW // 4):   # 3000: 0.056 -> 0.021 ms; 1e5: 0.42-0.51 vs 0.58-0.60 ms
         tree.sh[:] = _gather(h, tree.order)
         tree.hmax[:] = node_max(tree, tree.sh)
     return tree
