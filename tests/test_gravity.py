@@ -301,3 +301,43 @@ def test_freefall_collapse_30k(tmp_path):
     a shell whose particles, equal in radius at t = 0, spread by a few per cent by t = 1."""
     eu, es = _freefall(tmp_path, 30000, 1.0)
     assert np.all(np.abs(eu) < 0.02) and np.all(np.abs(es) < 0.01), (eu, es)
+
+
+def _f32_vs_f64(pos, m, eps, theta, ndim=3):
+    """Tree gravity with the float32 multipole / far-particle sums against the same walk
+    summed in float64 (``TUNE['float32'] = False``, bitwise the pre-float32 code)."""
+    from sphsim.physics import gravity as G
+    tree = build_tree(pos, m, ndim)
+    a32, p32 = gravity_tree(tree, pos, m, eps, 1.0, theta)
+    old = G.TUNE["float32"]
+    G.TUNE["float32"] = False
+    try:
+        a64, p64 = gravity_tree(tree, pos, m, eps, 1.0, theta)
+    finally:
+        G.TUNE["float32"] = old
+    d = np.linalg.norm(a32 - a64, axis=1) / np.linalg.norm(a64, axis=1)
+    return np.sqrt(np.mean(d ** 2)), d.max(), np.max(np.abs(p32 - p64) / np.abs(p64))
+
+
+@pytest.mark.parametrize("case", ["plummer 0.3", "plummer 0.7", "2d 0.7", "cluster + far",
+                                  "overflow"])
+def test_float32_sums_keep_float64_accuracy(case):
+    # float32 round-off (~1e-6 rms, measured) must stay far below the tree's own error
+    # (>= 1e-4 rms at theta >= 0.3), also where the dynamic range is extreme: a 1e-6
+    # cluster seen from a group spanning 1e8 (nodes near the box go to float64; without
+    # that the potential was off by 1.3e-2), and a particle at 1e30, whose 1/r^2 overflows
+    # float32 (the group falls back to float64)
+    rng = np.random.default_rng(4)
+    kind, theta = case.split(" ", 1)[0], 0.7
+    if kind in ("plummer", "2d"):
+        theta = float(case.split()[1])
+        pos, m = _set("plummer" if kind == "plummer" else "2d", 20000)
+        eps, ndim = EPS, (3 if kind == "plummer" else 2)
+    else:
+        pos = rng.normal(size=(4000, 3)) * (1e-6 if kind == "cluster" else 1.0)
+        pos[:5] = rng.normal(size=(5, 3))
+        pos[5] = [1e8 if kind == "cluster" else 1e30, 0, 0]
+        m, eps, ndim = np.full(4000, 1.0 / 4000), 0.0, 3
+    rms, mx, pot = _f32_vs_f64(pos, m, eps, theta, ndim)
+    assert rms < 1e-5 and pot < 1e-4
+    assert mx < (3e-4 if ndim == 2 else 1e-4)

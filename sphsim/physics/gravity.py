@@ -43,8 +43,17 @@ Engine notes (docs/performance.md): the walk reads one packed row per node
 sums use fused multiply-adds (``fastmath={"contract"}`` only, no reassociation); groups
 run in interleaved chunks with dynamic scheduling (chunk size 1), so nothing in the
 parallel function may be an array expression (it would be scheduled element by element).
+Group walks sum the accepted cells and the unsoftened particle nodes in float32
+(``_cells32``: twice the SIMD lanes), with lengths relative to the group box's corner in
+units of a power of two >= its span and the expansion written with unit vectors; nodes
+closer to the box than span / 16 (where those coordinates would lose > 1e-5 of the
+distance), softened pairs, and any group whose float32 sums overflow are summed in
+float64. The float32 results differ from float64 by ~1e-6 rms (tested), 100x below the
+tree's own error at theta = 0.3; ``TUNE['float32'] = False`` gives the float64 sums.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import numba
@@ -61,9 +70,10 @@ CONTRACT = {"contract"}
 H_FACTOR = 2.8  # spline support h = 2.8 eps (Springel 2005)
 
 THETA_WARN = 1.0
-# target group size (particles per shared walk) and the largest opened node summed
-# directly instead of descended (measured at N = 1e5, docs/performance.md)
-TUNE = {"group": 32, "pp_max": 8}
+# target group size (particles per shared walk), the largest opened node summed directly
+# instead of descended (measured at N = 1e5, docs/performance.md), and float32 sums of the
+# multipoles and far particles (``_cells32``; False: everything in float64)
+TUNE = {"group": 32, "pp_max": 8, "float32": True}
 # cell size used in the opening test = OPEN_SCALE x geometric side; theta = 0.7 meets
 # rms <= 1e-3, p99 <= 6e-3 with quadrupoles (docs/accuracy.md). Group walks: 1 (the group
 # box makes the test conservative); single-point walks (gravity_tree_at): 2/sqrt(3)
@@ -200,67 +210,9 @@ def _walk(g0, g1, g2, G0, G1, G2, geps, self_leaf, theta, nxt, leaf, bmin, bmax,
 
 @njit(cache=True, error_model="numpy")
 def _interact(tx, ty, tz, teps, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
-              count, mass, com, quad, multipole, ax, ay, az, ph, cbuf):
+              count, mass, com, quad, multipole, ax, ay, az, ph):
     """Accumulate (G = 1) accelerations/potentials of nt targets from the lists."""
-    for t in range(nt):
-        ax[t] = 0.0
-        ay[t] = 0.0
-        az[t] = 0.0
-        ph[t] = 0.0
-    # pack cells contiguously
-    if cbuf.shape[0] < nc:
-        cbuf = np.empty((max(nc, 2 * cbuf.shape[0]), 10))
-    for k in range(nc):
-        nd = cells[k]
-        cbuf[k, 0] = com[nd, 0]
-        cbuf[k, 1] = com[nd, 1]
-        cbuf[k, 2] = com[nd, 2]
-        cbuf[k, 3] = mass[nd]
-        for q in range(6):
-            cbuf[k, 4 + q] = quad[nd, q]
-    for k in range(nc):
-        cx = cbuf[k, 0]
-        cy = cbuf[k, 1]
-        cz = cbuf[k, 2]
-        m = cbuf[k, 3]
-        if multipole >= 2:
-            qxx = cbuf[k, 4]
-            qyy = cbuf[k, 5]
-            qzz = cbuf[k, 6]
-            qxy = cbuf[k, 7]
-            qxz = cbuf[k, 8]
-            qyz = cbuf[k, 9]
-            for t in range(nt):
-                dx = tx[t] - cx
-                dy = ty[t] - cy
-                dz = tz[t] - cz
-                r2 = dx * dx + dy * dy + dz * dz
-                rinv2 = 1.0 / r2
-                rinv = np.sqrt(rinv2)
-                rinv3 = rinv * rinv2
-                rinv5 = rinv3 * rinv2
-                qx = qxx * dx + qxy * dy + qxz * dz
-                qy = qxy * dx + qyy * dy + qyz * dz
-                qz = qxz * dx + qyz * dy + qzz * dz
-                xqx = dx * qx + dy * qy + dz * qz
-                f = -m * rinv3 - 2.5 * xqx * rinv5 * rinv2
-                ax[t] += f * dx + qx * rinv5
-                ay[t] += f * dy + qy * rinv5
-                az[t] += f * dz + qz * rinv5
-                ph[t] -= m * rinv + 0.5 * xqx * rinv5
-        else:
-            for t in range(nt):
-                dx = tx[t] - cx
-                dy = ty[t] - cy
-                dz = tz[t] - cz
-                r2 = dx * dx + dy * dy + dz * dz
-                rinv2 = 1.0 / r2
-                rinv = np.sqrt(rinv2)
-                f = -m * rinv * rinv2
-                ax[t] += f * dx
-                ay[t] += f * dy
-                az[t] += f * dz
-                ph[t] -= m * rinv
+    _cells64(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ax, ay, az, ph, True)
     for k in range(nl):
         nd = leafs[k]
         s = start[nd]
@@ -283,7 +235,6 @@ def _interact(tx, ty, tz, teps, tid, nt, cells, nc, leafs, nl, spos, smass, seps
                 ay[t] += m * fac * dy
                 az[t] += m * fac * dz
                 ph[t] += m * w
-    return cbuf
 
 
 @njit(cache=True, parallel=True)
@@ -307,10 +258,16 @@ def _walk_rows(bmin, bmax, com, centre, half, epsmax, itheta):
 
 
 @njit(cache=True, error_model="numpy")
-def _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf, count, wk, cells, leafs):
+def _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf, count, wk, cells, leafs, lim2):
     """Interaction lists of a target box [g, G] (node data from ``_walk_rows``): accepted
     nodes (multipoles) and particle nodes (leaves, or any opened node holding <= pp_max
-    particles: summed directly)."""
+    particles: summed directly).
+
+    Storage classes (the lists themselves do not depend on lim2): a cell whose centre of
+    mass lies within sqrt(lim2) of the box is stored as -(nd + 1) (summed in float64); a
+    particle node beyond every pair's spline support is stored as -(nd + 1) (Newtonian,
+    summed in float32) unless it lies within sqrt(lim2) of the box (then stored as nd,
+    summed in float64 with the masks, which do not fire)."""
     nn = nxt.shape[0]
     nc = 0
     nl = 0
@@ -352,7 +309,7 @@ def _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf, count, wk, cells, l
             if d2 > lim * lim:
                 if nc >= cells.shape[0]:
                     cells = _grow_i(cells, nc + 1)
-                cells[nc] = nd
+                cells[nc] = nd if d2 >= lim2 else -(nd + 1)
                 nc += 1
                 nd = nxt[nd]
                 continue
@@ -361,7 +318,7 @@ def _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf, count, wk, cells, l
                 leafs = _grow_i(leafs, nl + 1)
             # beyond every pair's spline support (and disjoint from the group): stored as
             # -(nd + 1), summed without the softening masks
-            leafs[nl] = -(nd + 1) if far else nd
+            leafs[nl] = -(nd + 1) if (far and s2 >= lim2) else nd
             nl += 1
             nd = nxt[nd]
         else:
@@ -370,31 +327,74 @@ def _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf, count, wk, cells, l
 
 
 @njit(cache=True, error_model="numpy", fastmath=CONTRACT)
-def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
-                count, mass, com, quad, multipole, ax, ay, az, ph, cbuf, sbuf):
-    """Accumulate (G = 1) accelerations/potentials of nt targets from the lists.
-
-    Inner loops run over targets (independent accumulators, SIMD-friendly, branch-free):
-    cells as monopole + quadrupole; particles exactly Newtonian with pairs closer than
-    the spline support h = 2.8 max(eps_i, eps_j) (and the self pair) masked out and
-    counted, then added with the spline kernel (``_pair``) in a scalar pass only for
-    the particle nodes that have such pairs."""
-    for t in range(nt):
-        ax[t] = 0.0
-        ay[t] = 0.0
-        az[t] = 0.0
-        ph[t] = 0.0
-    if cbuf.shape[0] < nc:
-        cbuf = np.empty((max(nc, 2 * cbuf.shape[0]), 10))
+def _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, S, ax, ay,
+             az, ph, cbuf, t32, leafs, nl, start, count, spos, smass):
+    """Multipole sums of the accepted cells in float32 (SIMD lanes twice as wide as float64):
+    lengths relative to the group's corner (ox, oy, oz) in units of S (a power of two, so
+    the scaling is exact); unit vectors n = x / r keep every term of order M / r^2
+    (Hernquist 1987, eqs. 2-3 rewritten: a = -M n / r^2 + [Q.n - 5/2 (n.Q.n) n] / r^4,
+    phi = -M / r - (n.Q.n) / (2 r^3)). Each float32 term carries a relative round-off of
+    ~1e-7, four orders below the multipole truncation error at theta <= 1.
+    The particle nodes beyond every pair's spline support (negative entries of leafs:
+    exactly Newtonian, a = m x / r^3) are summed here too, packed after the cells.
+    Cells stored negative (within 1/16 of the group's span of its box, where the float32
+    coordinates relative to the corner would lose more than ~1e-5 of the distance) are
+    left to ``_cells64``. Writes ax..ph (float64, G = 1); returns (ok, cbuf): ok False if
+    a sum overflowed (extreme dynamic range): the caller redoes the group in float64."""
+    iS = 1.0 / S
+    iS2 = iS * iS
+    x32 = t32[0]
+    y32 = t32[1]
+    z32 = t32[2]
+    bx = t32[3]
+    by = t32[4]
+    bz = t32[5]
+    bp = t32[6]
+    nfar = 0
+    for k in range(nl):
+        if leafs[k] < 0:
+            nfar += count[-leafs[k] - 1]
+    if cbuf.shape[0] < nc + nfar:
+        cbuf = np.empty((max(nc + nfar, 2 * cbuf.shape[0]), 10), dtype=np.float32)
+    # lanes padded to a multiple of 8 with copies of the first target (results unused),
+    # so the whole target loop runs in full 8-wide vectors (a scalar remainder of up to 7
+    # targets of a 29-target group took back most of the float32 gain)
+    nt8 = min((nt + 7) // 8 * 8, x32.shape[0])
+    for t in range(nt8):
+        s_ = t if t < nt else 0
+        x32[t] = np.float32((tx[s_] - ox) * iS)
+        y32[t] = np.float32((ty[s_] - oy) * iS)
+        z32[t] = np.float32((tz[s_] - oz) * iS)
+        bx[t] = np.float32(0.0)
+        by[t] = np.float32(0.0)
+        bz[t] = np.float32(0.0)
+        bp[t] = np.float32(0.0)
+    c32 = 0
     for k in range(nc):
         nd = cells[k]
-        cbuf[k, 0] = com[nd, 0]
-        cbuf[k, 1] = com[nd, 1]
-        cbuf[k, 2] = com[nd, 2]
-        cbuf[k, 3] = mass[nd]
+        if nd < 0:   # close to the group box: float64 (``_cells64``)
+            continue
+        cbuf[c32, 0] = np.float32((com[nd, 0] - ox) * iS)
+        cbuf[c32, 1] = np.float32((com[nd, 1] - oy) * iS)
+        cbuf[c32, 2] = np.float32((com[nd, 2] - oz) * iS)
+        cbuf[c32, 3] = np.float32(mass[nd])
         for q in range(6):
-            cbuf[k, 4 + q] = quad[nd, q]
-    for k in range(nc):
+            cbuf[c32, 4 + q] = np.float32(quad[nd, q] * iS2)
+        c32 += 1
+    r_ = c32
+    for k in range(nl):
+        if leafs[k] < 0:
+            nd = -leafs[k] - 1
+            for j in range(start[nd], start[nd] + count[nd]):
+                cbuf[r_, 0] = np.float32((spos[j, 0] - ox) * iS)
+                cbuf[r_, 1] = np.float32((spos[j, 1] - oy) * iS)
+                cbuf[r_, 2] = np.float32((spos[j, 2] - oz) * iS)
+                cbuf[r_, 3] = np.float32(smass[j])
+                r_ += 1
+    one = np.float32(1.0)
+    c25 = np.float32(2.5)
+    c05 = np.float32(0.5)
+    for k in range(c32):
         cx = cbuf[k, 0]
         cy = cbuf[k, 1]
         cz = cbuf[k, 2]
@@ -406,47 +406,153 @@ def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps
             qxy = cbuf[k, 7]
             qxz = cbuf[k, 8]
             qyz = cbuf[k, 9]
-            for t in range(nt):
-                dx = tx[t] - cx
-                dy = ty[t] - cy
-                dz = tz[t] - cz
+            for t in range(nt8):
+                dx = x32[t] - cx
+                dy = y32[t] - cy
+                dz = z32[t] - cz
                 r2 = dx * dx + dy * dy + dz * dz
-                rinv2 = 1.0 / r2
-                rinv = np.sqrt(rinv2)
-                rinv3 = rinv * rinv2
-                rinv5 = rinv3 * rinv2
-                qx = qxx * dx + qxy * dy + qxz * dz
-                qy = qxy * dx + qyy * dy + qyz * dz
-                qz = qxz * dx + qyz * dy + qzz * dz
-                xqx = dx * qx + dy * qy + dz * qz
-                f = -m * rinv3 - 2.5 * xqx * rinv5 * rinv2
-                ax[t] += f * dx + qx * rinv5
-                ay[t] += f * dy + qy * rinv5
-                az[t] += f * dz + qz * rinv5
-                ph[t] -= m * rinv + 0.5 * xqx * rinv5
+                rinv = one / np.sqrt(r2)
+                nx = dx * rinv
+                ny = dy * rinv
+                nz = dz * rinv
+                rinv2 = rinv * rinv
+                qx = qxx * nx + qxy * ny + qxz * nz
+                qy = qxy * nx + qyy * ny + qyz * nz
+                qz = qxz * nx + qyz * ny + qzz * nz
+                nqn = nx * qx + ny * qy + nz * qz
+                qr2 = rinv2 * rinv2
+                f = -m * rinv2 - c25 * nqn * qr2
+                bx[t] += f * nx + qx * qr2
+                by[t] += f * ny + qy * qr2
+                bz[t] += f * nz + qz * qr2
+                bp[t] -= m * rinv + c05 * nqn * rinv2 * rinv
         else:
-            for t in range(nt):
-                dx = tx[t] - cx
-                dy = ty[t] - cy
-                dz = tz[t] - cz
+            for t in range(nt8):
+                dx = x32[t] - cx
+                dy = y32[t] - cy
+                dz = z32[t] - cz
                 r2 = dx * dx + dy * dy + dz * dz
-                rinv2 = 1.0 / r2
-                rinv = np.sqrt(rinv2)
-                f = -m * rinv * rinv2
-                ax[t] += f * dx
-                ay[t] += f * dy
-                az[t] += f * dz
-                ph[t] -= m * rinv
-    # particle nodes (a negative entry -(nd + 1): every pair Newtonian): pack sources contiguously
+                rinv = one / np.sqrt(r2)
+                f = -m * rinv * rinv * rinv
+                bx[t] += f * dx
+                by[t] += f * dy
+                bz[t] += f * dz
+                bp[t] -= m * rinv
+    for k in range(c32, c32 + nfar):
+        sx = cbuf[k, 0]
+        sy = cbuf[k, 1]
+        sz = cbuf[k, 2]
+        m = cbuf[k, 3]
+        for t in range(nt8):
+            dx = sx - x32[t]
+            dy = sy - y32[t]
+            dz = sz - z32[t]
+            r2 = dx * dx + dy * dy + dz * dz
+            rinv = one / np.sqrt(r2)
+            fac = m * (rinv * rinv * rinv)
+            bx[t] += fac * dx
+            by[t] += fac * dy
+            bz[t] += fac * dz
+            bp[t] -= m * rinv
+    ok = True
+    for t in range(nt):
+        fx = np.float64(bx[t])
+        fy = np.float64(by[t])
+        fz = np.float64(bz[t])
+        fp = np.float64(bp[t])
+        if not (np.isfinite(fx) and np.isfinite(fy) and np.isfinite(fz) and np.isfinite(fp)):
+            ok = False
+        ax[t] = fx * iS2
+        ay[t] = fy * iS2
+        az[t] = fz * iS2
+        ph[t] = fp * iS
+    return ok, cbuf
+
+
+@njit(cache=True, error_model="numpy", fastmath=CONTRACT)
+def _cells64(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ax, ay, az, ph, every):
+    """Cell sums in float64 (the formulas of the module docstring), added to ax..ph: every
+    cell (``every``: the fallback of ``_cells32``, after zeroing) or only the cells stored
+    negative (close to the group box)."""
+    if every:
+        for t in range(nt):
+            ax[t] = 0.0
+            ay[t] = 0.0
+            az[t] = 0.0
+            ph[t] = 0.0
+    for k in range(nc):
+        nd = cells[k]
+        if nd < 0:
+            nd = -nd - 1
+        elif not every:
+            continue
+        cx = com[nd, 0]
+        cy = com[nd, 1]
+        cz = com[nd, 2]
+        m = mass[nd]
+        qxx = quad[nd, 0]
+        qyy = quad[nd, 1]
+        qzz = quad[nd, 2]
+        qxy = quad[nd, 3]
+        qxz = quad[nd, 4]
+        qyz = quad[nd, 5]
+        if multipole < 2:
+            qxx = 0.0
+            qyy = 0.0
+            qzz = 0.0
+            qxy = 0.0
+            qxz = 0.0
+            qyz = 0.0
+        for t in range(nt):
+            dx = tx[t] - cx
+            dy = ty[t] - cy
+            dz = tz[t] - cz
+            r2 = dx * dx + dy * dy + dz * dz
+            rinv2 = 1.0 / r2
+            rinv = np.sqrt(rinv2)
+            rinv3 = rinv * rinv2
+            rinv5 = rinv3 * rinv2
+            qx = qxx * dx + qxy * dy + qxz * dz
+            qy = qxy * dx + qyy * dy + qyz * dz
+            qz = qxz * dx + qyz * dy + qzz * dz
+            xqx = dx * qx + dy * qy + dz * qz
+            f = -m * rinv3 - 2.5 * xqx * rinv5 * rinv2
+            ax[t] += f * dx + qx * rinv5
+            ay[t] += f * dy + qy * rinv5
+            az[t] += f * dz + qz * rinv5
+            ph[t] -= m * rinv + 0.5 * xqx * rinv5
+
+
+@njit(cache=True, error_model="numpy", fastmath=CONTRACT)
+def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
+                count, mass, com, quad, multipole, ax, ay, az, ph, cbuf, sbuf, ox, oy, oz, S,
+                t32):
+    """Accumulate (G = 1) accelerations/potentials of nt targets from the lists.
+
+    Inner loops run over targets (independent accumulators, SIMD-friendly, branch-free):
+    cells as monopole + quadrupole and unsoftened particle nodes in float32 (``_cells32``;
+    nodes near the box, or all on overflow, in float64: ``_cells64``); other particles
+    exactly Newtonian with pairs closer than the spline support h = 2.8 max(eps_i, eps_j)
+    (and the self pair) masked out and counted, then added with the spline kernel
+    (``_pair``) in a scalar pass only for the particle nodes that have such pairs."""
+    ok, cbuf = _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, S,
+                        ax, ay, az, ph, cbuf, t32, leafs, nl, start, count, spos, smass)
+    _cells64(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ax, ay, az, ph, not ok)
+    # particle nodes (a negative entry -(nd + 1): every pair Newtonian, already summed by
+    # _cells32 unless it fell back): pack sources contiguously
     ns = 0
     for k in range(nl):
         nd = leafs[k]
+        if nd < 0 and ok:
+            continue
         ns += count[nd if nd >= 0 else -nd - 1]
     if sbuf.shape[0] < ns:
         sbuf = np.empty((max(ns, 2 * sbuf.shape[0]), 5))
     ns = 0
     for k in range(nl):
         nd = leafs[k]
+        if nd < 0 and ok:
+            continue
         nd = nd if nd >= 0 else -nd - 1
         s = start[nd]
         for j in range(s, s + count[nd]):
@@ -461,6 +567,8 @@ def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps
     ns = 0
     for k in range(nl):
         nd = leafs[k]
+        if nd < 0 and ok:
+            continue
         if nd < 0:
             nd = -nd - 1
             for jj in range(ns, ns + count[nd]):
@@ -540,14 +648,14 @@ def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps
 
 @njit(cache=True)
 def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
-                leaf, wk, mass, com, quad, multipole, G, pp_max):
+                leaf, wk, mass, com, quad, multipole, G, pp_max, f32):
     """Target groups c, c + nchunk, ... (own buffers; writes only their particles' slots).
     A group is a run of Morton-consecutive particles gof[g]:gof[g+1]; its box is the tight
     box of all its particles."""
     ngroups = gof.shape[0] - 1
     cells = np.empty(1024, dtype=np.int64)
     leafs = np.empty(256, dtype=np.int64)
-    cbuf = np.empty((1024, 10))
+    cbuf = np.empty((1024, 10), dtype=np.float32)
     sbuf = np.empty((2048, 5))
     cap = 16
     for g in range(c, ngroups, nchunk):
@@ -561,6 +669,7 @@ def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, co
     ay = np.empty(cap)
     az = np.empty(cap)
     ph = np.empty(cap)
+    t32 = np.empty((7, (cap + 7) // 8 * 8), dtype=np.float32)
     for g in range(c, ngroups, nchunk):
         nt = 0
         g0 = np.inf
@@ -592,11 +701,17 @@ def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, co
                 nt += 1
         if nt == 0:
             continue
+        # float32 sums: lengths from the group box's corner in units of a power of two
+        # >= its span (all of the group's particles: independent of the active set); nodes
+        # closer to the box than span / 16 are summed in float64 instead
+        span = max(G0 - g0, G1 - g1, G2 - g2)
+        S = 2.0 ** math.ceil(math.log2(span)) if span > 0.0 else 1.0
+        lim2 = (span / 16.0) ** 2 if f32 else np.inf
         cells, nc, leafs, nl = _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf,
-                                       count, wk, cells, leafs)
+                                       count, wk, cells, leafs, lim2)
         cbuf, sbuf = _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass,
                                  seps, start, count, mass, com, quad, multipole, ax, ay, az,
-                                 ph, cbuf, sbuf)
+                                 ph, cbuf, sbuf, g0, g1, g2, S, t32)
         for t in range(nt):
             i = tid[t]
             acc[i, 0] = G * ax[t]
@@ -628,14 +743,14 @@ def _target_groups(start, count, leaves, gmax):
 
 @njit(cache=True, parallel=True)
 def _tree_self(gof, spos, smass, seps, active_s, start, count, nxt, leaf, wk, mass, com,
-               quad, multipole, G, nchunk, pp_max, acc, pot):
+               quad, multipole, G, nchunk, pp_max, f32, acc, pot):
     """Groups in nchunk interleaved chunks (a group's result does not depend on its chunk).
     acc, pot: zeroed outputs, allocated by the caller: this runs with a parallel chunk
     size of 1, under which an array expression here (np.zeros) would become a parfor
     scheduled one element at a time (measured: 1.6 ms of overhead at N = 1649)."""
     for c in prange(nchunk):
         _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
-                    leaf, wk, mass, com, quad, multipole, G, pp_max)
+                    leaf, wk, mass, com, quad, multipole, G, pp_max, f32)
 
 
 @njit(cache=True, parallel=True)
@@ -647,7 +762,6 @@ def _tree_points(points, peps, spos, smass, seps, start, count, nxt, leaf, bmin,
     for i in prange(m):
         cells = np.empty(1024, dtype=np.int64)
         leafs = np.empty(256, dtype=np.int64)
-        cbuf = np.empty((1024, 10))
         tx = np.empty(1)
         ty = np.empty(1)
         tz = np.empty(1)
@@ -664,7 +778,7 @@ def _tree_points(points, peps, spos, smass, seps, start, count, nxt, leaf, bmin,
         cells, nc, leafs, nl = _walk(tx[0], ty[0], tz[0], tx[0], ty[0], tz[0], te[0], -1,
                                      theta, nxt, leaf, bmin, bmax, com, epsmax, centre, half, cells, leafs)
         _interact(tx, ty, tz, te, tid, 1, cells, nc, leafs, nl, spos, smass, seps, start,
-                  count, mass, com, quad, multipole, ax, ay, az, ph, cbuf)
+                  count, mass, com, quad, multipole, ax, ay, az, ph)
         acc[i, 0] = G * ax[0]
         acc[i, 1] = G * ay[0]
         acc[i, 2] = G * az[0]
@@ -773,7 +887,7 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     try:
         _tree_self(gof, tree.spos, tree.smass, seps, act_s, tree.start, tree.count, tree.next,
                    tree.leaf, wk, tree.mass, tree.com, tree.quad, int(multipole), float(G),
-                   nchunk, int(TUNE["pp_max"]), acc_s, pot_s)
+                   nchunk, int(TUNE["pp_max"]), bool(TUNE["float32"]), acc_s, pot_s)
     finally:
         numba.set_parallel_chunksize(old)
     return _scatter_back(acc_s, pot_s, tree.order)
