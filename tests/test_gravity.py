@@ -110,16 +110,33 @@ def test_tree_at_points_and_active():
     ad, pd = gravity_direct_at(pos, m, EPS, pts, 0.01, 1.0)
     assert np.allclose(at, ad, rtol=2e-3, atol=2e-4 * np.abs(ad).max())
     assert np.allclose(pt, pd, rtol=1e-3)
+    from sphsim.physics import gravity as G
     act = np.zeros(5000, bool)
     act[::7] = True
-    a1, p1 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=act)
-    a2, p2 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7)
-    assert np.array_equal(a1[act], a2[act]) and np.all(a1[~act] == 0) and np.all(p1[~act] == 0)
-    # a handful of active targets runs in fewer parallel chunks: the same bits
     few = np.zeros(5000, bool)
     few[[3, 700, 701, 2500, 4999]] = True
-    a3, p3 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=few)
-    assert np.array_equal(a3[few], a2[few]) and np.array_equal(p3[few], p2[few])
+    old = G.TUNE["float32"]
+    try:
+        for f32 in (False, True):
+            G.TUNE["float32"] = f32
+            a1, p1 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=act)
+            a2, p2 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7)
+            a3, p3 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=few)
+            assert np.all(a1[~act] == 0) and np.all(p1[~act] == 0)
+            if not f32:
+                # float64 sums: a target's result does not depend on which others are
+                # active, nor on the parallel chunking (a handful runs in fewer chunks)
+                assert np.array_equal(a1[act], a2[act]) and np.array_equal(p1[act], p2[act])
+                assert np.array_equal(a3[few], a2[few]) and np.array_equal(p3[few], p2[few])
+            else:
+                # float32 sums serve groups with >= 8 active targets; the others are summed
+                # in float64: the same interaction lists, results within float32 round-off
+                for a, p, sel in ((a1, p1, act), (a3, p3, few)):
+                    d = np.linalg.norm(a[sel] - a2[sel], axis=1) / np.linalg.norm(a2[sel], axis=1)
+                    assert d.max() < 1e-4 and np.sqrt(np.mean(d ** 2)) < 1e-5
+                    assert np.max(np.abs(p[sel] / p2[sel] - 1)) < 1e-5
+    finally:
+        G.TUNE["float32"] = old
 
 
 def test_softening_kernel():

@@ -35,21 +35,24 @@ sum m (3 x_a x_b - r^2 delta_ab), x = target - com)
     a   = -G M x / r^3 + G [ Q.x / r^5 - 5 (x.Q.x) x / (2 r^7) ].
 
 2D runs use the same 1/r^2 law in the z = 0 plane. Walk and sums are in a fixed order,
-so results are identical for any number of threads, and a particle's result does not
-depend on which other particles are active.
+so results are identical for any number of threads; a particle's interaction list does
+not depend on which other particles are active (nor, with float64 sums, its result).
 
 Engine notes (docs/performance.md): the walk reads one packed row per node
 (``_walk_rows``: box, com, the opening radius l/theta + delta precomputed per call); the
 sums use fused multiply-adds (``fastmath={"contract"}`` only, no reassociation); groups
 run in interleaved chunks with dynamic scheduling (chunk size 1), so nothing in the
 parallel function may be an array expression (it would be scheduled element by element).
-Group walks sum the accepted cells and the unsoftened particle nodes in float32
-(``_cells32``: twice the SIMD lanes), with lengths relative to the group box's corner in
-units of a power of two >= its span and the expansion written with unit vectors; nodes
+Group walks with >= 8 active targets sum the accepted cells and the Newtonian particle
+pairs in float32 (``_interact_g32``: twice the SIMD lanes), with lengths relative to the
+group box's corner in units of a power of two >= its span, the expansion written with
+unit vectors, and partial sums flushed into float64 every 32 terms; nodes and pairs
 closer to the box than span / 16 (where those coordinates would lose > 1e-5 of the
 distance), softened pairs, and any group whose float32 sums overflow are summed in
 float64. The float32 results differ from float64 by ~1e-6 rms (tested), 100x below the
-tree's own error at theta = 0.3; ``TUNE['float32'] = False`` gives the float64 sums.
+tree's own error at theta = 0.3; ``TUNE['float32'] = False`` gives the float64 sums
+everywhere (bitwise the code before float32 sums). Groups with fewer active targets
+(individual time steps) are summed in float64: padded float32 lanes cost more there.
 """
 from __future__ import annotations
 
@@ -68,11 +71,12 @@ from .tree import Tree, build_tree, check_finite, node_max, _gather
 CONTRACT = {"contract"}
 
 H_FACTOR = 2.8  # spline support h = 2.8 eps (Springel 2005)
+BLOCK32 = 32  # float32 terms summed before each flush into the float64 totals (_flush32)
 
 THETA_WARN = 1.0
 # target group size (particles per shared walk), the largest opened node summed directly
 # instead of descended (measured at N = 1e5, docs/performance.md), and float32 sums of the
-# multipoles and far particles (``_cells32``; False: everything in float64)
+# Newtonian interactions in groups with >= 8 active targets (``_interact_g32``; False: float64)
 TUNE = {"group": 32, "pp_max": 8, "float32": True}
 # cell size used in the opening test = OPEN_SCALE x geometric side; theta = 0.7 meets
 # rms <= 1e-3, p99 <= 6e-3 with quadrupoles (docs/accuracy.md). Group walks: 1 (the group
@@ -326,9 +330,24 @@ def _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf, count, wk, cells, l
     return cells, nc, leafs, nl
 
 
+@njit(cache=True, inline="always")
+def _flush32(t32, ax, ay, az, ph, nt, iS2, iS):
+    """Add the float32 partial sums t32[3:7] of the targets to their float64 totals and
+    reset them (every BLOCK32 terms: a float32 sum of n same-signed terms drifts by ~n 6e-8)."""
+    for t in range(nt):
+        ax[t] += np.float64(t32[3, t]) * iS2
+        ay[t] += np.float64(t32[4, t]) * iS2
+        az[t] += np.float64(t32[5, t]) * iS2
+        ph[t] += np.float64(t32[6, t]) * iS
+        t32[3, t] = 0.0
+        t32[4, t] = 0.0
+        t32[5, t] = 0.0
+        t32[6, t] = 0.0
+
+
 @njit(cache=True, error_model="numpy", fastmath=CONTRACT)
-def _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, S, ax, ay,
-             az, ph, cbuf, t32, leafs, nl, start, count, spos, smass):
+def _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, S, cbuf, t32,
+             leafs, nl, start, count, spos, smass, ax, ay, az, ph):
     """Multipole sums of the accepted cells in float32 (SIMD lanes twice as wide as float64):
     lengths relative to the group's corner (ox, oy, oz) in units of S (a power of two, so
     the scaling is exact); unit vectors n = x / r keep every term of order M / r^2
@@ -339,8 +358,9 @@ def _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, 
     exactly Newtonian, a = m x / r^3) are summed here too, packed after the cells.
     Cells stored negative (within 1/16 of the group's span of its box, where the float32
     coordinates relative to the corner would lose more than ~1e-5 of the distance) are
-    left to ``_cells64``. Writes ax..ph (float64, G = 1); returns (ok, cbuf): ok False if
-    a sum overflowed (extreme dynamic range): the caller redoes the group in float64."""
+    left to ``_cells64``. Sets the targets' scaled float32 coordinates t32[0:3] (lanes
+    padded to a multiple of 8); sums in t32[3:7], added to ax..ph (float64, G = 1) every
+    BLOCK32 terms; returns (cbuf, nt8)."""
     iS = 1.0 / S
     iS2 = iS * iS
     x32 = t32[0]
@@ -426,6 +446,8 @@ def _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, 
                 by[t] += f * ny + qy * qr2
                 bz[t] += f * nz + qz * qr2
                 bp[t] -= m * rinv + c05 * nqn * rinv2 * rinv
+            if (k + 1) % BLOCK32 == 0:
+                _flush32(t32, ax, ay, az, ph, nt, iS2, iS)
         else:
             for t in range(nt8):
                 dx = x32[t] - cx
@@ -438,6 +460,9 @@ def _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, 
                 by[t] += f * dy
                 bz[t] += f * dz
                 bp[t] -= m * rinv
+            if (k + 1) % BLOCK32 == 0:
+                _flush32(t32, ax, ay, az, ph, nt, iS2, iS)
+    _flush32(t32, ax, ay, az, ph, nt, iS2, iS)
     for k in range(c32, c32 + nfar):
         sx = cbuf[k, 0]
         sy = cbuf[k, 1]
@@ -454,25 +479,16 @@ def _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, 
             by[t] += fac * dy
             bz[t] += fac * dz
             bp[t] -= m * rinv
-    ok = True
-    for t in range(nt):
-        fx = np.float64(bx[t])
-        fy = np.float64(by[t])
-        fz = np.float64(bz[t])
-        fp = np.float64(bp[t])
-        if not (np.isfinite(fx) and np.isfinite(fy) and np.isfinite(fz) and np.isfinite(fp)):
-            ok = False
-        ax[t] = fx * iS2
-        ay[t] = fy * iS2
-        az[t] = fz * iS2
-        ph[t] = fp * iS
-    return ok, cbuf
+        if (k - c32 + 1) % BLOCK32 == 0:
+            _flush32(t32, ax, ay, az, ph, nt, iS2, iS)
+    _flush32(t32, ax, ay, az, ph, nt, iS2, iS)
+    return cbuf, nt8
 
 
 @njit(cache=True, error_model="numpy", fastmath=CONTRACT)
 def _cells64(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ax, ay, az, ph, every):
     """Cell sums in float64 (the formulas of the module docstring), added to ax..ph: every
-    cell (``every``: the fallback of ``_cells32``, after zeroing) or only the cells stored
+    cell (``every``: ``_interact_g``, after zeroing) or only the cells stored
     negative (close to the group box)."""
     if every:
         for t in range(nt):
@@ -525,34 +541,25 @@ def _cells64(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ax, ay, az, 
 
 @njit(cache=True, error_model="numpy", fastmath=CONTRACT)
 def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
-                count, mass, com, quad, multipole, ax, ay, az, ph, cbuf, sbuf, ox, oy, oz, S,
-                t32):
+                count, mass, com, quad, multipole, ax, ay, az, ph, sbuf):
     """Accumulate (G = 1) accelerations/potentials of nt targets from the lists.
 
+    All in float64 (``TUNE['float32'] = False``, and the fallback of ``_interact_g32``).
     Inner loops run over targets (independent accumulators, SIMD-friendly, branch-free):
-    cells as monopole + quadrupole and unsoftened particle nodes in float32 (``_cells32``;
-    nodes near the box, or all on overflow, in float64: ``_cells64``); other particles
-    exactly Newtonian with pairs closer than the spline support h = 2.8 max(eps_i, eps_j)
+    cells as monopole + quadrupole; particles exactly Newtonian with pairs closer than the spline support h = 2.8 max(eps_i, eps_j)
     (and the self pair) masked out and counted, then added with the spline kernel
     (``_pair``) in a scalar pass only for the particle nodes that have such pairs."""
-    ok, cbuf = _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, S,
-                        ax, ay, az, ph, cbuf, t32, leafs, nl, start, count, spos, smass)
-    _cells64(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ax, ay, az, ph, not ok)
-    # particle nodes (a negative entry -(nd + 1): every pair Newtonian, already summed by
-    # _cells32 unless it fell back): pack sources contiguously
+    _cells64(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ax, ay, az, ph, True)
+    # particle nodes (a negative entry -(nd + 1): every pair Newtonian): pack sources contiguously
     ns = 0
     for k in range(nl):
         nd = leafs[k]
-        if nd < 0 and ok:
-            continue
         ns += count[nd if nd >= 0 else -nd - 1]
     if sbuf.shape[0] < ns:
         sbuf = np.empty((max(ns, 2 * sbuf.shape[0]), 5))
     ns = 0
     for k in range(nl):
         nd = leafs[k]
-        if nd < 0 and ok:
-            continue
         nd = nd if nd >= 0 else -nd - 1
         s = start[nd]
         for j in range(s, s + count[nd]):
@@ -567,8 +574,6 @@ def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps
     ns = 0
     for k in range(nl):
         nd = leafs[k]
-        if nd < 0 and ok:
-            continue
         if nd < 0:
             nd = -nd - 1
             for jj in range(ns, ns + count[nd]):
@@ -643,7 +648,130 @@ def _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps
                     ay[t] += m * fac * dy
                     az[t] += m * fac * dz
                     ph[t] += m * w
-    return cbuf, sbuf
+    return sbuf
+
+
+@njit(cache=True, error_model="numpy", fastmath=CONTRACT)
+def _interact_g32(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, seps, start,
+                  count, mass, com, quad, multipole, ax, ay, az, ph, cbuf, sb32, fl, ox, oy,
+                  oz, S, lim2, t32):
+    """``_interact_g`` with float32 sums (``TUNE['float32']``): cells and unsoftened
+    particle nodes in ``_cells32``; the other particle nodes (stored nd >= 0) in a float32
+    SIMD pass over targets that masks out, and flags, every pair that is softened
+    (r < 2.8 max(eps_i, eps_j)), closer than sqrt(lim2) (float32 coordinates too coarse)
+    or the self pair; the flagged pairs are then summed in float64 (``_pair``) by a scalar
+    pass. A pair is counted once either way, and ``_pair`` is exactly Newtonian for r >= h,
+    so the float32 classification of boundary pairs does not matter. Cells stored negative
+    (near the box) are summed in float64 (``_cells64``). Returns (cbuf, sb32, fl); the
+    caller checks the results for overflow."""
+    for t in range(nt):
+        ax[t] = 0.0
+        ay[t] = 0.0
+        az[t] = 0.0
+        ph[t] = 0.0
+    cbuf, nt8 = _cells32(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ox, oy, oz, S,
+                         cbuf, t32, leafs, nl, start, count, spos, smass, ax, ay, az, ph)
+    _cells64(tx, ty, tz, nt, cells, nc, mass, com, quad, multipole, ax, ay, az, ph, False)
+    iS = 1.0 / S
+    x32 = t32[0]
+    y32 = t32[1]
+    z32 = t32[2]
+    bx = t32[3]
+    by = t32[4]
+    bz = t32[5]
+    bp = t32[6]
+    h32 = t32[7]
+    for t in range(nt8):
+        h32[t] = np.float32(2.8 * te[t if t < nt else 0] * iS)
+    ns = 0
+    cmax = 0
+    for k in range(nl):
+        if leafs[k] >= 0:
+            ns += count[leafs[k]]
+            cmax = max(cmax, count[leafs[k]])
+    if sb32.shape[0] < ns:
+        sb32 = np.empty((max(ns, 2 * sb32.shape[0]), 5), dtype=np.float32)
+    if fl.shape[0] < cmax * nt8:
+        fl = np.empty(max(cmax * nt8, 2 * fl.shape[0]), dtype=np.uint8)
+    ns = 0
+    for k in range(nl):
+        nd = leafs[k]
+        if nd < 0:
+            continue
+        for j in range(start[nd], start[nd] + count[nd]):
+            sb32[ns, 0] = np.float32((spos[j, 0] - ox) * iS)
+            sb32[ns, 1] = np.float32((spos[j, 1] - oy) * iS)
+            sb32[ns, 2] = np.float32((spos[j, 2] - oz) * iS)
+            sb32[ns, 3] = np.float32(smass[j])
+            sb32[ns, 4] = np.float32(2.8 * seps[j] * iS)
+            ns += 1
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    l2 = np.float32(max(lim2 * iS * iS, 1e-6))
+    ns = 0
+    for k in range(nl):
+        nd = leafs[k]
+        if nd < 0:
+            continue
+        c = count[nd]
+        nf = 0
+        for jj in range(c):
+            sx = sb32[ns + jj, 0]
+            sy = sb32[ns + jj, 1]
+            sz = sb32[ns + jj, 2]
+            m = sb32[ns + jj, 3]
+            hj = sb32[ns + jj, 4]
+            base = jj * nt8
+            for t in range(nt8):
+                dx = sx - x32[t]
+                dy = sy - y32[t]
+                dz = sz - z32[t]
+                r2 = dx * dx + dy * dy + dz * dz
+                hh = h32[t] if h32[t] > hj else hj
+                good = (r2 > hh * hh) & (r2 >= l2)
+                rinv = one / np.sqrt(r2 if good else one)
+                rinv = rinv if good else zero
+                fac = m * (rinv * rinv * rinv)
+                bx[t] += fac * dx
+                by[t] += fac * dy
+                bz[t] += fac * dz
+                bp[t] -= m * rinv
+                fl[base + t] = 0 if good else 1
+        ns += c
+        _flush32(t32, ax, ay, az, ph, nt, iS * iS, iS)
+        # flagged pairs of the real targets, less the self pairs (always flagged: r = 0)
+        s0 = start[nd]
+        for jj in range(c):
+            base = jj * nt8
+            for t in range(nt):
+                nf += fl[base + t]
+        for t in range(nt):
+            if s0 <= tid[t] and tid[t] < s0 + c:
+                nf -= 1
+        if nf == 0:
+            continue
+        for jj in range(c):
+            j = s0 + jj
+            sx = spos[j, 0]
+            sy = spos[j, 1]
+            sz = spos[j, 2]
+            m = smass[j]
+            ej = seps[j]
+            base = jj * nt8
+            for t in range(nt):
+                if fl[base + t] == 0 or tid[t] == j:
+                    continue
+                dx = sx - tx[t]
+                dy = sy - ty[t]
+                dz = sz - tz[t]
+                r2 = dx * dx + dy * dy + dz * dz
+                ee = te[t] if te[t] > ej else ej
+                fac, w = _pair(r2, 2.8 * ee)
+                ax[t] += m * fac * dx
+                ay[t] += m * fac * dy
+                az[t] += m * fac * dz
+                ph[t] += m * w
+    return cbuf, sb32, fl
 
 
 @njit(cache=True)
@@ -669,7 +797,9 @@ def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, co
     ay = np.empty(cap)
     az = np.empty(cap)
     ph = np.empty(cap)
-    t32 = np.empty((7, (cap + 7) // 8 * 8), dtype=np.float32)
+    t32 = np.empty((8, (cap + 7) // 8 * 8), dtype=np.float32)
+    sb32 = np.empty((2048, 5), dtype=np.float32)
+    fl = np.empty(16 * ((cap + 7) // 8 * 8), dtype=np.uint8)
     for g in range(c, ngroups, nchunk):
         nt = 0
         g0 = np.inf
@@ -680,8 +810,8 @@ def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, co
         G2 = -np.inf
         geps = 0.0
         for i in range(gof[g], gof[g + 1]):
-            # group box and eps over all its particles (so the interaction list, hence
-            # every active particle's result, does not depend on which others are active)
+            # group box and eps over all its particles (so the interaction list does not
+            # depend on which others are active)
             x = spos[i, 0]
             y = spos[i, 1]
             z = spos[i, 2]
@@ -703,15 +833,29 @@ def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, co
             continue
         # float32 sums: lengths from the group box's corner in units of a power of two
         # >= its span (all of the group's particles: independent of the active set); nodes
-        # closer to the box than span / 16 are summed in float64 instead
+        # and pairs closer to the box than span / 16 are summed in float64 instead
         span = max(G0 - g0, G1 - g1, G2 - g2)
         S = 2.0 ** math.ceil(math.log2(span)) if span > 0.0 else 1.0
-        lim2 = (span / 16.0) ** 2 if f32 else np.inf
-        cells, nc, leafs, nl = _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf,
-                                       count, wk, cells, leafs, lim2)
-        cbuf, sbuf = _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass,
-                                 seps, start, count, mass, com, quad, multipole, ax, ay, az,
-                                 ph, cbuf, sbuf, g0, g1, g2, S, t32)
+        ok = False
+        if f32 and nt >= 8:   # (fewer active targets: the padded float32 lanes cost more)
+            lim2 = (span / 16.0) ** 2
+            cells, nc, leafs, nl = _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf,
+                                           count, wk, cells, leafs, lim2)
+            cbuf, sb32, fl = _interact_g32(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl,
+                                           spos, smass, seps, start, count, mass, com, quad,
+                                           multipole, ax, ay, az, ph, cbuf, sb32, fl, g0, g1,
+                                           g2, S, lim2, t32)
+            ok = True
+            for t in range(nt):
+                if not (np.isfinite(ax[t]) and np.isfinite(ay[t]) and np.isfinite(az[t])
+                        and np.isfinite(ph[t])):
+                    ok = False   # float32 overflow (extreme dynamic range): redo in float64
+        if not ok:
+            cells, nc, leafs, nl = _walk_g(g0, g1, g2, G0, G1, G2, geps, pp_max, nxt, leaf,
+                                           count, wk, cells, leafs, np.inf)
+            sbuf = _interact_g(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass,
+                               seps, start, count, mass, com, quad, multipole, ax, ay, az, ph,
+                               sbuf)
         for t in range(nt):
             i = tid[t]
             acc[i, 0] = G * ax[t]
