@@ -191,14 +191,13 @@ class ForceCalculator:
             t0 = _t.perf_counter()
             gas.P, gas.cs = eos.compute_eos(gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
             v = self.vcfg
-            rows = None
-            if cand and act is None:   # the density solver's gather rows give hydro's symmetric rows
-                rows = T.symmetric_from_gather(cand[0][0], cand[0][1])
+            # the density solver's gather rows serve hydro (their one-sided pairs added there)
+            rows = {"gather_rows": cand[0]} if (cand and act is None) else {}
             a_h, dudt, vsig, divv, curlv = hydro.hydro_forces(
                 tree, gas.pos, vel, gas.mass, gas.h, gas.rho, gas.P, gas.cs, gas.omega, gas.alpha,
                 self.ndim, self.kid, self.box, visc_form=0 if v["form"] == "signal" else 1, beta=float(v["beta"]),
                 balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u,
-                **(dict(neighbours=rows) if act is None else dict(active=act, balsara_prev=self._balsara_prev(gas))))
+                **(rows if act is None else dict(active=act, balsara_prev=self._balsara_prev(gas))))
             acc += a_h
             gas.dudt = dudt if e["type"] == "adiabatic" else np.zeros(n)
             gas.vsig, gas.divv = vsig, divv

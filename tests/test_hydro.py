@@ -301,7 +301,8 @@ def test_packed_pair_loop_equals_the_generic_one_bitwise(ndim, box, nn, kid):
         acc, dudt, vsig = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
         if packed:
             pk = H._pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal)
-            H._forces_packed(targets, pk, offs, nbr, ndim, kid, box, 2.0, acc, dudt, vsig)
+            H._forces_packed(targets, pk, offs, nbr, np.zeros(n + 1, dtype=np.int64),
+                             np.zeros(0, dtype=np.int64), ndim, kid, box, 2.0, acc, dudt, vsig)
         else:
             H._forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, om, A, B, alpha, fbal, u,
                       offs, nbr, ndim, kid, box, 0, 2.0, 0.0, acc, dudt, vsig)
@@ -313,7 +314,8 @@ def test_packed_pair_loop_equals_the_generic_one_bitwise(ndim, box, nn, kid):
     for packed in (False, True):
         d, c, f = np.zeros(n), np.zeros(n), np.ones(n)
         if packed:
-            H._divcurl_packed(targets, pk, rho, om, cs, offs, nbr, ndim, kid, box, d, c, f)
+            H._divcurl_packed(targets, pk, rho, om, cs, offs, nbr, ndim, kid, box, d, c, f, h,
+                              np.zeros(0, dtype=np.uint8), np.zeros(0, dtype=np.int64))
         else:
             H._divcurl(targets, pos, vel, mass, invh, fac, rho, om, cs, offs, nbr, ndim, kid, box, d, c, f)
         dc.append((d, c, f))
@@ -346,3 +348,49 @@ def test_pressure_gradient_on_stretched_lattice(nn, lo, hi):
     ratio = np.sum(acc[:, 0] * exact) / np.sum(exact * exact)
     assert lo < ratio < hi, ratio
     assert np.max(np.abs(acc[:, 1:])) < 1e-3 * np.max(np.abs(exact))
+
+
+@pytest.mark.parametrize("ndim,box,nn,stretch", [c + (False,) for c in CASES] + [(3, [0, 0, 0], 58, True)])
+def test_gather_rows_with_one_sided_extras_equal_the_symmetric_rows(ndim, box, nn, stretch):
+    """hydro_forces(gather_rows=...) (the global step's path): div v / curl v over the
+    density solver's gather rows, flagging one-sided pairs, and forces over each gather row
+    plus its extra row must give the pairs of the symmetric rows: the same vsig (a max)
+    and forces / du/dt equal to round-off; a lost or doubled pair would differ by far more.
+    The last case has a strongly varying h (many one-sided pairs)."""
+    from sphsim.physics.density import compute_density as cd
+    from sphsim.physics.tree import extra_rows, neighbours_gather, neighbours_symmetric
+    box = np.array(box, float)
+    pos, vel, mass, u = random_gas(1500 if ndim == 3 else 800, ndim, box, 21)
+    if stretch:
+        pos[:, :3] = np.random.default_rng(4).normal(size=(len(mass), 3)) * np.linspace(0.2, 2, len(mass))[:, None]
+    tree, h, rho, om, P, cs = setup(pos, mass, ndim, box, nn, u=u)
+    alpha = np.random.default_rng(2).uniform(0.1, 1.0, len(mass))
+    lists = []   # a second solve from the converged h: one gather round serves everyone
+    h, rho, om, _ = cd(tree, pos, mass, h, ndim, 0, nn, box, lists_out=lists)
+    P, cs = compute_eos(rho, u, 2, gamma=5 / 3)
+    assert lists
+    gofs, gidx = lists[0]
+    go2, gi2 = neighbours_gather(tree, pos, pos, h, box)
+    assert np.array_equal(gofs, go2) and np.array_equal(gidx, gi2)
+    sym = neighbours_symmetric(tree, pos, h, box)
+    ref = hydro_forces(tree, pos, vel, mass, h, rho, P, cs, om, alpha, ndim, 0, box, neighbours=sym)
+    new = hydro_forces(tree, pos, vel, mass, h, rho, P, cs, om, alpha, ndim, 0, box,
+                       gather_rows=(gofs, gidx))
+    scale = np.abs(ref[0]).max()
+    assert np.allclose(new[0], ref[0], rtol=0, atol=1e-12 * scale)
+    assert np.allclose(new[1], ref[1], rtol=0, atol=1e-12 * np.abs(ref[1]).max())
+    assert np.array_equal(new[2], ref[2])
+    assert np.allclose(new[3], ref[3], rtol=1e-12, atol=1e-12 * np.abs(ref[3]).max())
+    # the row sets: gather row + extra row = symmetric row, for every particle
+    from sphsim.physics import hydro as Hm
+    n = len(mass)
+    flags = np.empty(gidx.shape[0], dtype=np.uint8)
+    nflag = np.zeros(n, dtype=np.int64)
+    pk = Hm._pack(pos, vel, 1 / h, np.ones(n), cs, np.ones(n), np.ones(n), mass, alpha, np.ones(n))
+    Hm._divcurl_packed(np.arange(n, dtype=np.int64), pk, rho, om, cs, gofs, gidx, ndim, 0, box,
+                       np.zeros(n), np.zeros(n), np.ones(n), h, flags, nflag)
+    eo, ei = extra_rows(gofs, gidx, flags, nflag)
+    assert ei.shape[0] > 0
+    for i in range(n):
+        row = np.sort(np.concatenate([gidx[gofs[i]:gofs[i + 1]], ei[eo[i]:eo[i + 1]]]))
+        assert np.array_equal(row, sym[1][sym[0][i]:sym[0][i + 1]])

@@ -443,7 +443,7 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
     ``lists_out`` (a list): receives ``(offsets, idx)``, the gather rows at the final H
     (row a: every j with r_ij < H_i of the a-th solved particle i, ascending; exactly
     ``tree.neighbours_gather(tree, pos, pos[solved], h[solved])``), when one gather round
-    served every particle, so hydro (``tree.symmetric_from_gather``) and the time-step
+    served every particle, so hydro (``hydro_forces(gather_rows=...)``) and the time-step
     limiter need no further tree walk.
 
     Round 0 fuses the gather with the solve (``_dens_wave``: one tree walk per group of

@@ -238,11 +238,13 @@ def _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal):
 
 
 @njit(parallel=True, cache=True)
-def _forces_packed(targets, pk, offs, nbr, ndim, kid, box, beta, acc, dudt, vsig):
+def _forces_packed(targets, pk, offs, nbr, eoffs, enbr, ndim, kid, box, beta, acc, dudt, vsig):
     """``_forces`` for the signal-velocity viscosity without conductivity (the default
     scheme), on packed rows; the same arithmetic in the same order, so the results are
     bitwise those of ``_forces``.  About 2x faster per pair (one row gather per neighbour,
-    the cubic spline inlined, minimum images only in periodic boxes)."""
+    the cubic spline inlined, minimum images only in periodic boxes).  Particle
+    targets[a]'s neighbours are row a of (offs, nbr) followed by row a of (eoffs, enbr)
+    (the extra rows of ``extra_rows``; empty rows: eoffs all 0)."""
     per = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
     for a in prange(targets.shape[0]):
         i = targets[a]
@@ -264,8 +266,11 @@ def _forces_packed(targets, pk, offs, nbr, ndim, kid, box, beta, acc, dudt, vsig
         az = 0.0
         du = 0.0
         vs = ci
-        for k in range(offs[a], offs[a + 1]):
-            j = nbr[k]
+        k0 = offs[a]
+        n1 = offs[a + 1] - k0
+        e0 = eoffs[a] - n1
+        for kk in range(n1 + eoffs[a + 1] - eoffs[a]):
+            j = nbr[k0 + kk] if kk < n1 else enbr[e0 + kk]
             if j == i:
                 continue
             dx = xi - pk[j, 0]
@@ -311,9 +316,21 @@ def _forces_packed(targets, pk, offs, nbr, ndim, kid, box, beta, acc, dudt, vsig
 
 
 @njit(parallel=True, cache=True)
-def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv, curlv, fbal):
-    """``_divcurl`` on packed rows (same arithmetic and order: bitwise the same results)."""
+def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv, curlv, fbal,
+                    h, flags, nflag):
+    """``_divcurl`` on packed rows (same arithmetic and order: bitwise the same results).
+
+    With ``flags`` of the length of nbr (rows = gather rows, r_ij < h_i: ``extra_rows``):
+    flags[k] = 1 when entry k (j in row a, i = targets[a]) is one-sided, i.e. i fails the
+    gather test of query j, r2 >= h_j^2 with r2 computed as ``density._dens_group`` does
+    for that query (x_i - x_j, floor minimum image, no fused multiply-add), so it is
+    bitwise the decision that built row j; nflag[a] = row a's flagged entries.  (A
+    zero-length ``flags``: none computed.)"""
     per = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
+    want = flags.shape[0] > 0
+    L0 = box[0]
+    L1 = box[1]
+    L2 = box[2]
     for a in prange(targets.shape[0]):
         i = targets[a]
         xi = pk[i, 0]
@@ -328,13 +345,28 @@ def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv
         cx = 0.0
         cy = 0.0
         cz = 0.0
+        nf = 0
         for k in range(offs[a], offs[a + 1]):
             j = nbr[k]
             if j == i:
+                if want:
+                    flags[k] = 0
                 continue
             dx = xi - pk[j, 0]
             dy = yi - pk[j, 1]
             dz = zi - pk[j, 2]
+            if want:
+                if per:
+                    gx = dx - (L0 * np.floor(dx / L0 + 0.5) if L0 > 0.0 else 0.0)
+                    gy = dy - (L1 * np.floor(dy / L1 + 0.5) if L1 > 0.0 else 0.0)
+                    gz = dz - (L2 * np.floor(dz / L2 + 0.5) if L2 > 0.0 else 0.0)
+                    r2g = gx * gx + gy * gy + gz * gz
+                else:
+                    r2g = dx * dx + dy * dy + dz * dz
+                hj = h[j]
+                f = 0 if r2g < hj * hj else 1
+                flags[k] = f
+                nf += f
             if per:
                 dx = min_image(dx, box[0])
                 dy = min_image(dy, box[1])
@@ -357,6 +389,8 @@ def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv
         curlv[i] = abs(s) * math.sqrt(cx * cx + cy * cy + cz * cz)
         den = abs(divv[i]) + curlv[i] + 1e-4 * cs[i] * 2.0 * ih
         fbal[i] = abs(divv[i]) / den if den > 0.0 else 1.0
+        if want:
+            nflag[a] = nf
 
 
 def _arr(x, n, name):
@@ -396,7 +430,7 @@ def _active_index(active, n, name="active"):
 
 def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, box,
                  visc_form=0, beta=2.0, balsara=True, conductivity=0.0, u=None,
-                 neighbours=None, active=None, balsara_prev=None):
+                 neighbours=None, active=None, balsara_prev=None, gather_rows=None):
     """Hydrodynamic accelerations and du/dt (see module docstring).
 
     Returns ``(acc (N,3), dudt (N,), vsig (N,), divv (N,), curlv (N,))``.
@@ -413,6 +447,13 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     viscosity); for a spatially compact 5% active set this is ~4x cheaper than the full call,
     for a random 5% set (neighbours cover everything) about the same.  With ``active``, ``neighbours`` (if
     given) must hold one row per active particle, in ascending particle order.
+
+    ``gather_rows = (offsets, idx)`` (without ``active``; instead of ``neighbours``): the
+    gather rows at h (row i: every j with r_ij < H_i, ``density.compute_density``'s
+    lists).  div v / curl v run over them (only r < H_i contributes), flagging the
+    one-sided entries on the way, and the forces run over each gather row followed by its
+    extra row (``tree.extra_rows``): the pairs of the symmetric rows, summed in another
+    order (results equal to round-off).
 
     ``balsara_prev = (divv, curlv)`` (with ``active``): the inactive neighbours' Balsara
     factors are taken from these stored values (each particle's div v and |curl v| at its
@@ -440,9 +481,19 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
         raise ValueError("artificial conductivity needs the specific internal energy u")
     u = np.zeros(n) if u is None else _arr(u, n, "u")
     act = _active_index(active, n)
+    packed = int(visc_form) == 0 and cond == 0.0
+    if gather_rows is not None:
+        if act is not None:
+            raise ValueError("hydro_forces: gather_rows serves the all-active call only")
+        if not packed:   # the generic loops take the merged symmetric rows
+            from .tree import symmetric_from_gather
+            neighbours = symmetric_from_gather(*gather_rows)
+            gather_rows = None
     if act is None:
         targets = np.arange(n, dtype=np.int64)
-        if neighbours is None:
+        if gather_rows is not None:
+            offs, nbr = gather_rows
+        elif neighbours is None:
             from .tree import neighbours_symmetric
             offs, nbr = neighbours_symmetric(tree, pos, h, boxa)
         else:
@@ -463,18 +514,22 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     with np.errstate(divide="ignore", invalid="ignore"):
         A = P / (omega * rho * rho)
         B = 1.0 / (omega * rho)
-    packed = int(visc_form) == 0 and cond == 0.0
     pk = _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal) if packed else None
+    flags = np.empty(nbr.shape[0] if gather_rows is not None else 0, dtype=np.uint8)
+    nflag = np.zeros(n if gather_rows is not None else 0, dtype=np.int64)
+    none8 = np.empty(0, dtype=np.uint8)
+    none64 = np.empty(0, dtype=np.int64)
 
-    def divcurl(tg, o, nb):
+    def divcurl(tg, o, nb, fl=none8, nf=none64):
         if packed:
-            _divcurl_packed(tg, pk, rho, omega, cs, o, nb, int(ndim), int(kid), boxa, divv, curlv, fbal)
+            _divcurl_packed(tg, pk, rho, omega, cs, o, nb, int(ndim), int(kid), boxa, divv, curlv,
+                            fbal, h, fl, nf)
         else:
             _divcurl(tg, pos, vel, mass, invh, fac, rho, omega, cs, o, nb, int(ndim), int(kid), boxa,
                      divv, curlv, fbal)
 
     if act is None or not balsara:
-        divcurl(targets, offs, nbr)
+        divcurl(targets, offs, nbr, flags, nflag)
     elif balsara_prev is not None:
         dprev = _arr(balsara_prev[0], n, "balsara_prev divv")
         cprev = _arr(balsara_prev[1], n, "balsara_prev curlv")
@@ -494,7 +549,13 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     vsig = np.zeros(n)
     if packed:
         pk[:, 13] = fbal
-        _forces_packed(targets, pk, offs, nbr, int(ndim), int(kid), boxa, float(beta), acc, dudt, vsig)
+        if gather_rows is not None:
+            from .tree import extra_rows
+            eoffs, enbr = extra_rows(offs, nbr, flags, nflag)
+        else:
+            eoffs, enbr = np.zeros(targets.shape[0] + 1, dtype=np.int64), none64
+        _forces_packed(targets, pk, offs, nbr, eoffs, enbr, int(ndim), int(kid), boxa, float(beta),
+                       acc, dudt, vsig)
     else:
         _forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u,
                 offs, nbr, int(ndim), int(kid), boxa, int(visc_form), float(beta), cond, acc,

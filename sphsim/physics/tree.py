@@ -1356,3 +1356,52 @@ def symmetric_from_gather(goffs, gidx):
     uidx = np.empty(int(uoffs[-1]), dtype=np.int64)
     _union_rows(goffs, gidx, toffs, tidx, uoffs, uidx, False)
     return uoffs, uidx
+
+
+@njit(cache=True, parallel=True)
+def _extra_pairs(goffs, gidx, flags, foffs, ej, ei):
+    """The flagged entries as pairs (j, i) = (row that needs i, i), in row-i order."""
+    n = goffs.shape[0] - 1
+    for i in prange(n):
+        w = foffs[i]
+        if foffs[i + 1] == w:
+            continue
+        for k in range(goffs[i], goffs[i + 1]):
+            if flags[k]:
+                ej[w] = gidx[k]
+                ei[w] = i
+                w += 1
+
+
+@njit(cache=True)
+def _extra_csr(ej, ei, n):
+    """Counting sort of the pairs (j, i) by row j, stable (ascending i within a row)."""
+    eoffs = np.zeros(n + 1, dtype=np.int64)
+    for t in range(ej.shape[0]):
+        eoffs[ej[t] + 1] += 1
+    for j in range(n):
+        eoffs[j + 1] += eoffs[j]
+    cur = eoffs[:n].copy()
+    eidx = np.empty(ej.shape[0], dtype=np.int64)
+    for t in range(ej.shape[0]):
+        j = ej[t]
+        eidx[cur[j]] = ei[t]
+        cur[j] += 1
+    return eoffs, eidx
+
+
+def extra_rows(goffs, gidx, flags, nflag):
+    """The one-sided neighbours that gather rows lack: row j lists every i (ascending)
+    with j in gather row i (r_ij < h_i) but i not in gather row j (r_ij >= h_j), from the
+    flags of the gather entries (``hydro._divcurl_packed`` sets them while it walks the
+    gather rows).  Gather row i followed by extra row i is the symmetric row i (every j
+    with r_ij < max(h_i, h_j)): the sets of ``symmetric_from_gather`` (tested), another
+    order within a row, without its CSR transpose and merge (only the ~5% of entries
+    that are one-sided move)."""
+    n = goffs.shape[0] - 1
+    foffs = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(nflag, out=foffs[1:])
+    ej = np.empty(int(foffs[-1]), dtype=np.int64)
+    ei = np.empty(int(foffs[-1]), dtype=np.int64)
+    _extra_pairs(goffs, gidx, flags, foffs, ej, ei)
+    return _extra_csr(ej, ei, n)
