@@ -737,14 +737,12 @@ def _interact_g32(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, se
                 bz[t] += fac * dz
                 bp[t] -= m * rinv
                 fl[base + t] = 0 if good else 1
+                nf += 1 if (t < nt and not good) else 0
         ns += c
         _flush32(t32, ax, ay, az, ph, nt, iS * iS, iS)
-        # flagged pairs of the real targets, less the self pairs (always flagged: r = 0)
+        # flagged pairs of the real targets (not the padded lanes), less the self pairs
+        # (always flagged: r = 0)
         s0 = start[nd]
-        for jj in range(c):
-            base = jj * nt8
-            for t in range(nt):
-                nf += fl[base + t]
         for t in range(nt):
             if s0 <= tid[t] and tid[t] < s0 + c:
                 nf -= 1
