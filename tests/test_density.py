@@ -232,3 +232,42 @@ def test_fused_gather_and_solve_equal_the_two_pass_path(boxv):
     for f, r in zip(compute_density(tree, pos, mass, 0.3 * h, 3, 0, 50, box),
                     compute_density(tree, pos, mass, 0.3 * h, 3, 0, 50, box, gather=two_pass)):
         assert np.array_equal(f, r)
+
+
+@pytest.mark.parametrize("kid", [0, 1, 2, 3])
+def test_kernel_sums_in_fixed_lanes(kid):
+    """The solver's kernel sums (rho and d rho / dH) write their terms m w and m (3 w + q w')
+    and add term k into lane k % 8, the lanes combined pairwise, bitwise as written here;
+    they agree with exactly rounded sums to 1e-14 and count the candidates with r < H."""
+    from sphsim.physics.density import _ksum_r, _lane_sum, LANES
+    from numba import njit
+    from sphsim.physics.kernels import kernel_dshape, kernel_norm, kernel_shape
+    lane_sum = njit(lambda t, n: _lane_sum(t, n))
+
+    def lanes(t):
+        s = [0.0] * LANES
+        for k, v in enumerate(t):
+            s[k % LANES] += v
+        return ((s[0] + s[1]) + (s[2] + s[3])) + ((s[4] + s[5]) + (s[6] + s[7]))
+    rng = np.random.default_rng(3)
+    H = 0.7
+    for n in (0, 1, 7, 8, 9, 87, 200):
+        r = rng.uniform(0.0, 1.2 * H, n)
+        r2 = r * r
+        m = rng.uniform(0.5, 1.5, n)
+        t1 = np.empty(n)
+        t2 = np.empty(n)
+        rho, drho, cnt = _ksum_r(r, r2, m, n, H, 3, kid, t1, t2)
+        q = r * (1.0 / H)
+        inside = (r2 < H * H) & (q < 1.0)
+        w = np.array([kernel_shape(x, 3, kid) if k else 0.0 for x, k in zip(q, inside)])
+        dw = np.array([kernel_dshape(x, 3, kid) if k else 0.0 for x, k in zip(q, inside)])
+        a = m * w
+        b = m * (3 * w + q * dw)
+        assert np.array_equal(t1, a) and np.allclose(t2, b, rtol=1e-15, atol=0)
+        assert lane_sum(t1, n) == lanes(t1) and lane_sum(t2, n) == lanes(t2)
+        assert cnt == int(inside.sum())
+        c = kernel_norm(3, kid)
+        for got, terms in ((rho, a), (-drho * H, b)):
+            exact = c * math.fsum(terms) / H ** 3
+            assert abs(got - exact) <= 1e-14 * max(abs(exact), 1e-300)

@@ -15,7 +15,9 @@ i.e. the root of  f(H) = rho_sum(H) - m_i (eta / H)^d,  with Newton-Raphson
 
 Neighbour candidates come from the tree within ``search_factor * H`` of each particle:
 in the first round from a walk fused with the solve (``_dens_wave``: one walk per group of
-Morton-consecutive particles, solved in place; the kernel sums run branch-free), later
+Morton-consecutive particles, solved in place; the kernel sums run branch-free and are
+added in eight fixed lanes, term k into lane k % 8, so they vectorise and their bits do
+not depend on the thread count or the machine's vector width), later
 from ``neighbours_gather``; a particle whose root lies beyond its candidate radius is
 re-gathered with a larger radius in the next round (rounds are over *sets* of particles,
 never Python loops over particles).
@@ -53,79 +55,122 @@ def min_image(dx, L):
     return dx
 
 
+LANES = 8  # partial sums of the kernel sums (term k into lane k % LANES)
+
+
+@njit(cache=True, inline="always")
+def _lane_sum(t, n):
+    """sum of t[:n] in LANES = 8 fixed partial sums (term k into lane k % 8, in list order),
+    combined pairwise at the end.  A fixed order, so the same list gives the same bits on
+    any thread count and machine; eight independent chains, so it runs at the adder's
+    throughput instead of its latency."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    s3 = 0.0
+    s4 = 0.0
+    s5 = 0.0
+    s6 = 0.0
+    s7 = 0.0
+    nb = n // 8
+    for b in range(nb):
+        k = 8 * b
+        s0 += t[k]
+        s1 += t[k + 1]
+        s2 += t[k + 2]
+        s3 += t[k + 3]
+        s4 += t[k + 4]
+        s5 += t[k + 5]
+        s6 += t[k + 6]
+        s7 += t[k + 7]
+    k = 8 * nb
+    r = n - k
+    if r > 0:
+        s0 += t[k]
+    if r > 1:
+        s1 += t[k + 1]
+    if r > 2:
+        s2 += t[k + 2]
+    if r > 3:
+        s3 += t[k + 3]
+    if r > 4:
+        s4 += t[k + 4]
+    if r > 5:
+        s5 += t[k + 5]
+    if r > 6:
+        s6 += t[k + 6]
+    return ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+
+
 @njit(cache=True)
-def _ksum_r(r2b, mb, cnt_all, H, ndim, kid):
+def _ksum_r(rb, r2b, mb, cnt_all, H, ndim, kid, t1, t2):
     """rho_sum(H), d rho_sum / dH and the neighbour count of one particle from its cached
-    candidate distances r2b[:cnt_all] and masses mb (list order; pairs beyond H skipped
-    before the square root)."""
+    candidate distances rb[:cnt_all] (and their squares r2b; a candidate counts when
+    r2 < H^2 and r / H < 1) and masses mb.
+
+    Two passes: the terms m_j w(q_j) and m_j (d w + q w') are written to the scratch rows
+    t1, t2 by a loop without branches or reductions (so it vectorises: the sqrt is taken
+    once per candidate by the caller), then summed by ``_lane_sum`` in a fixed order."""
     invh = 1.0 / H
     H2 = H * H
-    rs = 0.0
-    drs = 0.0
     cnt = 0
     if kid == 0:
-        # cubic spline without branches (mispredicted ~half the time otherwise; 2x faster):
-        # every candidate is computed and masked by multiplying with 0.0 or 1.0, which
-        # leaves each term bitwise the branchy value (w1 * 1 + w2 * 0 = w1) and adds
-        # exactly +-0.0 for candidates outside H, so the sums are those of the branchy loop
-        # (same terms, same order); q is clamped at 1 so far candidates stay finite.
+        # cubic spline without branches: every candidate is computed and masked by
+        # multiplying with 0.0 or 1.0 (w1 * 1 + w2 * 0 = w1 bitwise, and candidates outside
+        # H give +-0.0 terms); q is clamped at 1 so far candidates stay finite.
         for k in range(cnt_all):
-            r2 = r2b[k]
-            q = math.sqrt(r2) * invh
-            fi = np.float64((r2 < H2) & (q < 1.0))
+            q = rb[k] * invh
+            fi = np.float64((r2b[k] < H2) & (q < 1.0))
             q = min(q, 1.0)
             fn = np.float64(q < 0.5)
             ff = 1.0 - fn
             t = 1.0 - q
             w = ((1.0 - 6.0 * q * q + 6.0 * q * q * q) * fn + (2.0 * t * t * t) * ff) * fi
             dw = ((-12.0 * q + 18.0 * q * q) * fn + (-6.0 * t * t) * ff) * fi
-            rs += mb[k] * w
-            drs -= mb[k] * (ndim * w + q * dw)
+            t1[k] = mb[k] * w
+            t2[k] = mb[k] * (ndim * w + q * dw)
             cnt += int(fi)
-        c = kernel_norm(ndim, kid)
-        hd = invh ** ndim
-        return c * rs * hd, c * drs * hd * invh, cnt
-    for k in range(cnt_all):
-        r2 = r2b[k]
-        if r2 < H2:
-            q = math.sqrt(r2) * invh
-            if q < 1.0:
-                if kid == 0:   # cubic spline written out (same arithmetic as kernel_shape/_dshape)
-                    if q < 0.5:
-                        w = 1.0 - 6.0 * q * q + 6.0 * q * q * q
-                        dw = -12.0 * q + 18.0 * q * q
-                    else:
-                        t = 1.0 - q
-                        w = 2.0 * t * t * t
-                        dw = -6.0 * t * t
-                else:
+    else:
+        for k in range(cnt_all):
+            w = 0.0
+            dw = 0.0
+            q = 0.0
+            if r2b[k] < H2:
+                q = rb[k] * invh
+                if q < 1.0:
                     w = kernel_shape(q, ndim, kid)
                     dw = kernel_dshape(q, ndim, kid)
-                rs += mb[k] * w
-                drs -= mb[k] * (ndim * w + q * dw)
-                cnt += 1
+                    cnt += 1
+            t1[k] = mb[k] * w
+            t2[k] = mb[k] * (ndim * w + q * dw)
+    rs = _lane_sum(t1, cnt_all)
+    drs = -_lane_sum(t2, cnt_all)
     c = kernel_norm(ndim, kid)
     hd = invh ** ndim
     return c * rs * hd, c * drs * hd * invh, cnt
 
 
 @njit(cache=True, inline="always")
-def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, adaptive):
-    """Root H of one particle from its candidate distances r2b[:nc] (masses mb), starting
-    from H0 within the candidate radius rsa (see module docstring).
+def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, adaptive,
+               rb, t1, t2):
+    """Root H of one particle from its squared candidate distances r2b[:nc] (masses mb),
+    starting from H0 within the candidate radius rsa (see module docstring).  rb, t1, t2:
+    scratch rows of length >= nc (rb receives the distances).
 
     Returns ``(H, rho, omega, nneigh, status)``; for ``ST_MORE`` only H (the next guess)
     is meaningful; with ``adaptive=False`` H is the input (min(H0, rsa)) and omega = 1."""
+    for k in range(nc):
+        rb[k] = math.sqrt(r2b[k])
     Hc = min(H0, rsa)
     if not adaptive:
-        r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
+        r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, t1, t2)
         return Hc, r_, 1.0, c_, ST_DONE
     lo = 0.0
     hi = np.inf
     st = ST_DONE
     Hn = Hc
     for it in range(max_iter):
-        r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
+        r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, t1, t2)
         target = mi * etad / Hc ** ndim
         f = r_ - target
         fp = dr_ + ndim * target / Hc
@@ -154,7 +199,7 @@ def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, a
             break
         Hc = Hn
     Hc = Hn
-    r_, dr_, c_ = _ksum_r(r2b, mb, nc, Hc, ndim, kid)
+    r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, t1, t2)
     om = 1.0 + Hc * dr_ / (ndim * r_) if r_ > 0.0 else 1.0
     if st == ST_CAPPED or not (om > 0.05) or not math.isfinite(om):
         om = 1.0
@@ -174,6 +219,7 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
         nc = offs[a + 1] - k0
         r2b = np.empty(nc)
         mb = np.empty(nc)
+        wk = np.empty((3, nc))
         xi = pos[i, 0]
         yi = pos[i, 1]
         zi = pos[i, 2]
@@ -189,7 +235,7 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
             r2b[k] = dx * dx + dy * dy + dz * dz
             mb[k] = mass[j]
         Hw, r_, om, c_, st = _solve_one(r2b, mb, nc, mass[i], H[i], rsearch[a], etad, ndim,
-                                        kid, tol, max_iter, hmax, adaptive)
+                                        kid, tol, max_iter, hmax, adaptive, wk[0], wk[1], wk[2])
         if adaptive:
             H[i] = Hw
         if st != ST_MORE:
@@ -203,8 +249,8 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
 def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, nxt, leaf,
                 start, count, bmin, bmax, box, slack, periodic, H, etad, ndim, kid, tol,
                 max_iter, hmax, adaptive, rho, omega, nneigh, status, out, o0, cap, qstart,
-                qcnt, base, cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rH, rr, ro, rn, rs,
-                rw, rm):
+                qcnt, base, cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, t1, t2, rH, rr,
+                ro, rn, rs, rw, rm):
     """Gather and solve one group of queries gs..ge-1 (row qrow[k], particle act[row]):
     one tree walk for the group, candidates packed in ascending original index, then per
     query its candidates within qr[k] (the arithmetic of ``tree.neighbours_gather`` and of
@@ -254,11 +300,13 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
                 r2t[c] = dx * dx + dy * dy + dz * dz
         ri2 = ri * ri
         m = 0
-        for c in range(nc):
-            r2b[m] = r2t[c]
-            mb[m] = pm[c]
+        for c in range(nc):   # compress: the candidates within ri (one store each)
             cc[m] = c
             m += r2t[c] < ri2
+        for t in range(m):
+            c = cc[t]
+            r2b[t] = r2t[c]
+            mb[t] = pm[c]
         if periodic:   # _solve's distance (x_i - x_j, rint minimum image) for the sums
             for t in range(m):
                 c = cc[t]
@@ -267,7 +315,7 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
                 dz = min_image(q2 - pz[c], L2)
                 r2b[t] = dx * dx + dy * dy + dz * dz
         Hw, r_, om, c_, st = _solve_one(r2b, mb, m, mass[i], H[i], ri, etad, ndim, kid, tol,
-                                        max_iter, hmax, adaptive)
+                                        max_iter, hmax, adaptive, rb, t1, t2)
         t0 = k - gs
         rH[t0] = Hw
         rr[t0] = r_
@@ -311,7 +359,7 @@ def _cand_bufs(n):
     """Per-chunk candidate buffers of ``_dens_group`` for n candidates."""
     return (np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n),
             np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n),
-            np.empty(n), np.empty(n, dtype=np.int64))
+            np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n), np.empty(n))
 
 
 @njit(cache=True, parallel=True)
@@ -326,7 +374,7 @@ def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh,
         if gnext[c] < 0:
             continue
         n = max(ccap[c], 64)
-        cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc = _cand_bufs(n)
+        cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, t1, t2 = _cand_bufs(n)
         rH = np.empty(gmax)
         rr = np.empty(gmax)
         ro = np.empty(gmax)
@@ -345,11 +393,11 @@ def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh,
                             order, nxt, leaf, start, count, bmin, bmax, box, slack, periodic,
                             H, etad, ndim, kid, tol, max_iter, hmax, adaptive, rho, omega,
                             nneigh, status, out, c * cap + used, cap - used, qstart, qcnt, base,
-                            cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rH, rr, ro, rn, rs,
-                            rw, rm)
+                            cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, t1, t2, rH, rr,
+                            ro, rn, rs, rw, rm)
             if u <= -2:
                 n = max(2 * n, -u)
-                cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc = _cand_bufs(n)
+                cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, t1, t2 = _cand_bufs(n)
                 continue
             if u < 0:
                 gnext[c] = p

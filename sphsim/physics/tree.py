@@ -828,10 +828,12 @@ def group_walk(lo0, lo1, lo2, hi0, hi1, hi2, R, spos, sh, nh, order, nxt, leaf, 
     """One tree walk for a group of queries with bounding box [lo, hi] and largest radius R:
     the sorted slots cj[:nc] (and original indices co[:nc]) of every particle within
     max(R, sh_j) + slack of the box (node test: max(R, nh_node)), in tree order.  Returns nc,
-    or -2 - nc if the candidate buffers are too small."""
+    or -2 - n (n > the buffers' length: the candidates so far plus the next leaf) if the
+    candidate buffers are too small."""
     L0 = box[0]
     L1 = box[1]
     L2 = box[2]
+    periodic = L0 > 0.0 or L1 > 0.0 or L2 > 0.0
     nn = nxt.shape[0]
     nd = 0
     nc = 0
@@ -849,21 +851,39 @@ def group_walk(lo0, lo1, lo2, hi0, hi1, hi2, R, spos, sh, nh, order, nxt, leaf, 
             continue
         if leaf[nd]:
             s = start[nd]
-            for j in range(s, s + count[nd]):
-                Rj = R if R > sh[j] else sh[j]
-                Rj += slack
-                t = _gap(spos[j, 0], spos[j, 0], lo0, hi0, L0)
-                d2 = t * t
-                t = _gap(spos[j, 1], spos[j, 1], lo1, hi1, L1)
-                d2 += t * t
-                t = _gap(spos[j, 2], spos[j, 2], lo2, hi2, L2)
-                d2 += t * t
-                if d2 < Rj * Rj:
-                    if nc >= cj.shape[0]:
-                        return -2 - nc  # candidate buffers too small
+            e = s + count[nd]
+            if nc + count[nd] > cj.shape[0]:
+                return -2 - nc - count[nd]  # candidate buffers too small
+            inside = False
+            if not periodic:
+                # the leaf's far corner within R + slack of the box: every particle of it
+                # passes its own test (the box is tight and each gap is monotone in x)
+                t = max(max(lo0 - bmin[nd, 0], bmax[nd, 0] - hi0), 0.0)
+                f2 = t * t
+                t = max(max(lo1 - bmin[nd, 1], bmax[nd, 1] - hi1), 0.0)
+                f2 += t * t
+                t = max(max(lo2 - bmin[nd, 2], bmax[nd, 2] - hi2), 0.0)
+                f2 += t * t
+                Rs = R + slack
+                inside = f2 < Rs * Rs
+            if inside:
+                for j in range(s, e):
                     cj[nc] = j
                     co[nc] = order[j]
                     nc += 1
+            else:
+                for j in range(s, e):   # without branches: store, then advance if inside
+                    Rj = R if R > sh[j] else sh[j]
+                    Rj += slack
+                    t = _gap(spos[j, 0], spos[j, 0], lo0, hi0, L0)
+                    d2 = t * t
+                    t = _gap(spos[j, 1], spos[j, 1], lo1, hi1, L1)
+                    d2 += t * t
+                    t = _gap(spos[j, 2], spos[j, 2], lo2, hi2, L2)
+                    d2 += t * t
+                    cj[nc] = j
+                    co[nc] = order[j]
+                    nc += d2 < Rj * Rj
             nd = nxt[nd]
         else:
             nd += 1
