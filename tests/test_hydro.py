@@ -278,10 +278,11 @@ def test_active_mask_bitwise_identical(ndim, box, nn, balsara):
 
 
 @pytest.mark.parametrize("ndim,box,nn,kid", [(3, [1, 1, 1], 58, 0), (3, [0, 0, 0], 58, 1), (2, [1, 1, 0], 20, 0)])
-def test_packed_pair_loop_equals_the_generic_one_bitwise(ndim, box, nn, kid):
+def test_packed_pair_loop_equals_the_generic_one(ndim, box, nn, kid):
     """The default scheme (signal-velocity viscosity, no conductivity) runs a packed,
-    cubic-spline-inlined copy of the pair loop: it must give the generic loop's numbers
-    bit for bit (kernels, periodic and open boxes, 2D)."""
+    vectorised copy of the pair loop whose sums are added in fixed lanes: it must give the
+    generic loop's numbers to round-off, vsig bit for bit (kernels, periodic and open
+    boxes, 2D), and the same bits for 1 and 16 chunks."""
     from sphsim.physics import hydro as H
     from sphsim.physics.kernels import kernel_norm
     from sphsim.physics.tree import neighbours_symmetric
@@ -302,25 +303,32 @@ def test_packed_pair_loop_equals_the_generic_one_bitwise(ndim, box, nn, kid):
         if packed:
             pk = H._pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal)
             H._forces_packed(targets, pk, offs, nbr, np.zeros(n + 1, dtype=np.int64),
-                             np.zeros(0, dtype=np.int64), ndim, kid, box, 2.0, acc, dudt, vsig)
+                             np.zeros(0, dtype=np.int64), ndim, kid, box, 2.0, acc, dudt, vsig, 16)
+            a1, d1, v1 = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
+            H._forces_packed(targets, pk, offs, nbr, np.zeros(n + 1, dtype=np.int64),
+                             np.zeros(0, dtype=np.int64), ndim, kid, box, 2.0, a1, d1, v1, 1)
+            assert np.array_equal(a1, acc) and np.array_equal(d1, dudt) and np.array_equal(v1, vsig)
         else:
             H._forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, om, A, B, alpha, fbal, u,
                       offs, nbr, ndim, kid, box, 0, 2.0, 0.0, acc, dudt, vsig)
         out.append((acc, dudt, vsig))
-    for a, b in zip(*out):
-        assert np.array_equal(a, b)
+    (a0, d0, v0), (a1, d1, v1) = out
+    assert np.array_equal(v0, v1)
+    for x, y in ((a0, a1), (d0, d1)):   # each sum's round-off: relative to its terms' size
+        scale = np.abs(x).max()
+        assert np.abs(x - y).max() <= 1e-12 * scale and not np.array_equal(x, np.zeros_like(x))
     assert np.any(out[0][0] != 0.0) and np.any(out[0][1] != 0.0)
     dc = []
     for packed in (False, True):
         d, c, f = np.zeros(n), np.zeros(n), np.ones(n)
         if packed:
             H._divcurl_packed(targets, pk, rho, om, cs, offs, nbr, ndim, kid, box, d, c, f, h,
-                              np.zeros(0, dtype=np.uint8), np.zeros(0, dtype=np.int64))
+                              np.zeros(0, dtype=np.uint8), np.zeros(0, dtype=np.int64), 16)
         else:
             H._divcurl(targets, pos, vel, mass, invh, fac, rho, om, cs, offs, nbr, ndim, kid, box, d, c, f)
         dc.append((d, c, f))
     for a, b in zip(*dc):
-        assert np.array_equal(a, b)
+        assert np.abs(a - b).max() <= 1e-12 * np.abs(a).max()
     assert np.any(dc[0][1] != 0.0)
 
 
@@ -388,7 +396,7 @@ def test_gather_rows_with_one_sided_extras_equal_the_symmetric_rows(ndim, box, n
     nflag = np.zeros(n, dtype=np.int64)
     pk = Hm._pack(pos, vel, 1 / h, np.ones(n), cs, np.ones(n), np.ones(n), mass, alpha, np.ones(n))
     Hm._divcurl_packed(np.arange(n, dtype=np.int64), pk, rho, om, cs, gofs, gidx, ndim, 0, box,
-                       np.zeros(n), np.zeros(n), np.ones(n), h, flags, nflag)
+                       np.zeros(n), np.zeros(n), np.ones(n), h, flags, nflag, 16)
     eo, ei = extra_rows(gofs, gidx, flags, nflag)
     assert ei.shape[0] > 0
     for i in range(n):

@@ -47,9 +47,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
-from .density import _box3, min_image
+from .density import _box3, _lane_sum, min_image
 from .kernels import kernel_dshape, kernel_norm
 
 
@@ -237,88 +237,177 @@ def _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal):
     return pk
 
 
+@njit(cache=True, inline="always")
+def _chunk_rows(targets, offs, eoffs, c, nch):
+    """Targets a0..a1-1 of chunk c of nch and the longest row (+ extra row) among them."""
+    nt = targets.shape[0]
+    a0 = c * nt // nch
+    a1 = (c + 1) * nt // nch
+    L = 1
+    for a in range(a0, a1):
+        L = max(L, offs[a + 1] - offs[a] + eoffs[a + 1] - eoffs[a])
+    return a0, a1, L
+
+
+@njit(cache=True, inline="always")
+def _pack_row(pk, nbr, k0, n, o, cols, w, jj):
+    """Columns 0..cols-1 of the packed rows of neighbours nbr[k0 : k0 + n] into the
+    scratch rows w[:cols, o : o + n] (structure of arrays, so the pair pass vectorises);
+    their indices into jj."""
+    for k in range(n):
+        j = nbr[k0 + k]
+        jj[o + k] = j
+        for c in range(cols):
+            w[c, o + k] = pk[j, c]
+
+
+@njit(cache=True, inline="always")
+def _force_terms(w, t, k, xi, yi, zi, vxi, vyi, vzi, ihi, faci, ci, Ai, Bi, ali, fbi, beta,
+                 ndim, kid, per, box):
+    """Pair k of ``_forces_packed`` (neighbour columns w[:, k]) into t[:, k]: the terms of
+    a_x, a_y, a_z, du/dt and the pair's signal velocity (times the 0/1 pair factor)."""
+    dx = xi - w[0, k]
+    dy = yi - w[1, k]
+    dz = zi - w[2, k]
+    if per:
+        dx = min_image(dx, box[0])
+        dy = min_image(dy, box[1])
+        dz = min_image(dz, box[2])
+    r = math.sqrt(dx * dx + dy * dy + dz * dz)
+    nz = np.float64(r != 0.0)
+    invr = 1.0 / (r + (1.0 - nz))    # 1 / r, or 1 at r = 0 (where every term is times 0)
+    qi = r * ihi
+    qj = r * w[6, k]
+    # branch-free (the w < 0 and q tests are unpredictable): 0/1 factors select the same
+    # values as the branches of _forces (x * 1 = x, y + (+-0) = y)
+    Fi = faci * _dshape_masked(qi, ndim, kid)
+    Fj = w[7, k] * _dshape_masked(qj, ndim, kid)
+    fon = np.float64((Fi != 0.0) | (Fj != 0.0)) * nz   # 0: the pair is skipped
+    ex = dx * invr
+    ey = dy * invr
+    ez = dz * invr
+    wij = (vxi - w[3, k]) * ex + (vyi - w[4, k]) * ey + (vzi - w[5, k]) * ez
+    cbar = 0.5 * (ci + w[8, k])
+    fw = np.float64(wij < 0.0)
+    vsij = cbar - beta * (wij * fw)
+    t[4, k] = vsij * fon
+    mj = w[11, k] * fon
+    qf = (-0.5 * 0.5 * (ali + w[12, k]) * 0.5 * (fbi + w[13, k]) * vsij * wij) * fw
+    ti = Ai + qf * Bi
+    tj = w[9, k] + qf * w[10, k]
+    g = -mj * (ti * Fi + tj * Fj)
+    t[3, k] = mj * ti * Fi * wij
+    t[0, k] = g * ex
+    t[1, k] = g * ey
+    t[2, k] = g * ez
+
+
+@njit(cache=True, inline="always")
+def _divcurl_terms(w, t, fl, jj, h, k, i, xi, yi, zi, vxi, vyi, vzi, ih, fi, ndim, kid, per,
+                   want, box):
+    """Pair k of ``_divcurl_packed`` into t[:, k] (div v and curl v terms) and, with
+    ``want``, its one-sided flag into fl[k]."""
+    dx = xi - w[0, k]
+    dy = yi - w[1, k]
+    dz = zi - w[2, k]
+    if want:
+        if per:
+            L0 = box[0]
+            L1 = box[1]
+            L2 = box[2]
+            gx = dx - (L0 * np.floor(dx / L0 + 0.5) if L0 > 0.0 else 0.0)
+            gy = dy - (L1 * np.floor(dy / L1 + 0.5) if L1 > 0.0 else 0.0)
+            gz = dz - (L2 * np.floor(dz / L2 + 0.5) if L2 > 0.0 else 0.0)
+            r2g = gx * gx + gy * gy + gz * gz
+        else:
+            r2g = dx * dx + dy * dy + dz * dz
+        hj = w[12, k]
+        fl[k] = (r2g >= hj * hj) & (jj[k] != i)
+    if per:
+        dx = min_image(dx, box[0])
+        dy = min_image(dy, box[1])
+        dz = min_image(dz, box[2])
+    r = math.sqrt(dx * dx + dy * dy + dz * dz)
+    nz = np.float64(r != 0.0)
+    q = r * ih
+    # q >= 1 gives F = 0 (a +-0.0 term, as the branchy loop's skipped pair); r = 0 times 0
+    F = w[11, k] * fi * _dshape_masked(q, ndim, kid) / (r + (1.0 - nz)) * nz
+    ux = vxi - w[3, k]
+    uy = vyi - w[4, k]
+    uz = vzi - w[5, k]
+    t[0, k] = (ux * dx + uy * dy + uz * dz) * F
+    t[1, k] = (uy * dz - uz * dy) * F
+    t[2, k] = (uz * dx - ux * dz) * F
+    t[3, k] = (ux * dy - uy * dx) * F
+
+
 @njit(parallel=True, cache=True)
-def _forces_packed(targets, pk, offs, nbr, eoffs, enbr, ndim, kid, box, beta, acc, dudt, vsig):
+def _forces_packed(targets, pk, offs, nbr, eoffs, enbr, ndim, kid, box, beta, acc, dudt, vsig,
+                   nch):
     """``_forces`` for the signal-velocity viscosity without conductivity (the default
-    scheme), on packed rows; the same arithmetic in the same order, so the results are
-    bitwise those of ``_forces``.  About 2x faster per pair (one row gather per neighbour,
-    the cubic spline inlined, minimum images only in periodic boxes).  Particle
+    scheme) on packed rows: the same arithmetic per pair as ``_forces``; the sums are
+    added in the fixed lanes of ``density._lane_sum`` (results equal to round-off, and
+    independent of the thread count; vsig, a maximum, is bitwise the same).  Particle
     targets[a]'s neighbours are row a of (offs, nbr) followed by row a of (eoffs, enbr)
-    (the extra rows of ``extra_rows``; empty rows: eoffs all 0)."""
+    (the extra rows of ``extra_rows``; empty rows: eoffs all 0).
+
+    Per target three passes: its neighbours' packed rows are copied into columns
+    (structure of arrays), the pair terms are computed for all of them without branches
+    (the w < 0 and q tests are unpredictable; 0/1 factors select the same values as the
+    branches of ``_forces``, pairs at r = 0, the particle itself included, are multiplied
+    by 0), and the terms are summed.  About 2-3x faster per pair than one scalar pass."""
     per = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
-    for a in prange(targets.shape[0]):
-        i = targets[a]
-        xi = pk[i, 0]
-        yi = pk[i, 1]
-        zi = pk[i, 2]
-        vxi = pk[i, 3]
-        vyi = pk[i, 4]
-        vzi = pk[i, 5]
-        ihi = pk[i, 6]
-        faci = pk[i, 7]
-        ci = pk[i, 8]
-        Ai = pk[i, 9]
-        Bi = pk[i, 10]
-        ali = pk[i, 12]
-        fbi = pk[i, 13]
-        ax = 0.0
-        ay = 0.0
-        az = 0.0
-        du = 0.0
-        vs = ci
-        k0 = offs[a]
-        n1 = offs[a + 1] - k0
-        e0 = eoffs[a] - n1
-        for kk in range(n1 + eoffs[a + 1] - eoffs[a]):
-            j = nbr[k0 + kk] if kk < n1 else enbr[e0 + kk]
-            if j == i:
-                continue
-            dx = xi - pk[j, 0]
-            dy = yi - pk[j, 1]
-            dz = zi - pk[j, 2]
-            if per:
-                dx = min_image(dx, box[0])
-                dy = min_image(dy, box[1])
-                dz = min_image(dz, box[2])
-            r = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if r == 0.0:
-                continue
-            qi = r * ihi
-            qj = r * pk[j, 6]
-            # branch-free (the w < 0 and q tests are unpredictable): 0/1 factors select
-            # the same values as the branches of _forces (x * 1 = x, y + (+-0) = y)
-            Fi = faci * _dshape_masked(qi, ndim, kid)
-            Fj = pk[j, 7] * _dshape_masked(qj, ndim, kid)
-            fon = np.float64((Fi != 0.0) | (Fj != 0.0))   # 0: the pair is skipped
-            invr = 1.0 / r
-            ex = dx * invr
-            ey = dy * invr
-            ez = dz * invr
-            w = (vxi - pk[j, 3]) * ex + (vyi - pk[j, 4]) * ey + (vzi - pk[j, 5]) * ez
-            cbar = 0.5 * (ci + pk[j, 8])
-            fw = np.float64(w < 0.0)
-            vsij = cbar - beta * (w * fw)
-            vs = max(vs, vsij * fon)
-            mj = pk[j, 11] * fon
-            qf = (-0.5 * 0.5 * (ali + pk[j, 12]) * 0.5 * (fbi + pk[j, 13]) * vsij * w) * fw
-            ti = Ai + qf * Bi
-            tj = pk[j, 9] + qf * pk[j, 10]
-            g = -mj * (ti * Fi + tj * Fj)
-            du += mj * ti * Fi * w
-            ax += g * ex
-            ay += g * ey
-            az += g * ez
-        acc[i, 0] = ax
-        acc[i, 1] = ay
-        acc[i, 2] = az
-        dudt[i] = du
-        vsig[i] = vs
+    nt = targets.shape[0]
+    nch = max(min(nch, nt), 1)
+    for c in prange(nch):
+        a0, a1, L = _chunk_rows(targets, offs, eoffs, c, nch)
+        w = np.empty((14, L))
+        t = np.empty((5, L))
+        jj = np.empty(L, dtype=np.int64)
+        for a in range(a0, a1):
+            i = targets[a]
+            xi = pk[i, 0]
+            yi = pk[i, 1]
+            zi = pk[i, 2]
+            vxi = pk[i, 3]
+            vyi = pk[i, 4]
+            vzi = pk[i, 5]
+            ihi = pk[i, 6]
+            faci = pk[i, 7]
+            ci = pk[i, 8]
+            Ai = pk[i, 9]
+            Bi = pk[i, 10]
+            ali = pk[i, 12]
+            fbi = pk[i, 13]
+            n1 = offs[a + 1] - offs[a]
+            n2 = eoffs[a + 1] - eoffs[a]
+            na = n1 + n2
+            _pack_row(pk, nbr, offs[a], n1, 0, 14, w, jj)
+            _pack_row(pk, enbr, eoffs[a], n2, n1, 14, w, jj)
+            if kid == 0 and not per:   # constants folded: the loop vectorises
+                for k in range(na):
+                    _force_terms(w, t, k, xi, yi, zi, vxi, vyi, vzi, ihi, faci, ci, Ai, Bi, ali,
+                                 fbi, beta, 3, 0, False, box)
+            else:
+                for k in range(na):
+                    _force_terms(w, t, k, xi, yi, zi, vxi, vyi, vzi, ihi, faci, ci, Ai, Bi, ali,
+                                 fbi, beta, ndim, kid, per, box)
+            vs = ci
+            for k in range(na):
+                vs = max(vs, t[4, k])
+            acc[i, 0] = _lane_sum(t[0], na)
+            acc[i, 1] = _lane_sum(t[1], na)
+            acc[i, 2] = _lane_sum(t[2], na)
+            dudt[i] = _lane_sum(t[3], na)
+            vsig[i] = vs
 
 
 @njit(parallel=True, cache=True)
 def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv, curlv, fbal,
-                    h, flags, nflag):
-    """``_divcurl`` on packed rows (same arithmetic and order: bitwise the same results).
+                    h, flags, nflag, nch):
+    """``_divcurl`` on packed rows: the same arithmetic per pair, the sums added in the
+    fixed lanes of ``density._lane_sum`` (results equal to round-off; passes as in
+    ``_forces_packed``).
 
     With ``flags`` of the length of nbr (rows = gather rows, r_ij < h_i: ``extra_rows``):
     flags[k] = 1 when entry k (j in row a, i = targets[a]) is one-sided, i.e. i fails the
@@ -331,66 +420,65 @@ def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv
     L0 = box[0]
     L1 = box[1]
     L2 = box[2]
-    for a in prange(targets.shape[0]):
-        i = targets[a]
-        xi = pk[i, 0]
-        yi = pk[i, 1]
-        zi = pk[i, 2]
-        vxi = pk[i, 3]
-        vyi = pk[i, 4]
-        vzi = pk[i, 5]
-        ih = pk[i, 6]
-        fi = pk[i, 7]
-        dv = 0.0
-        cx = 0.0
-        cy = 0.0
-        cz = 0.0
-        nf = 0
-        for k in range(offs[a], offs[a + 1]):
-            j = nbr[k]
-            if j == i:
-                if want:
-                    flags[k] = 0
-                continue
-            dx = xi - pk[j, 0]
-            dy = yi - pk[j, 1]
-            dz = zi - pk[j, 2]
+    nt = targets.shape[0]
+    nch = max(min(nch, nt), 1)
+    noff = np.zeros(nt + 1, dtype=np.int64)
+    for c in prange(nch):
+        a0, a1, L = _chunk_rows(targets, offs, noff, c, nch)
+        w = np.empty((13, L))
+        t = np.empty((4, L))
+        jj = np.empty(L, dtype=np.int64)
+        fl = np.empty(L, dtype=np.int64)
+        for a in range(a0, a1):
+            i = targets[a]
+            xi = pk[i, 0]
+            yi = pk[i, 1]
+            zi = pk[i, 2]
+            vxi = pk[i, 3]
+            vyi = pk[i, 4]
+            vzi = pk[i, 5]
+            ih = pk[i, 6]
+            fi = pk[i, 7]
+            k0 = offs[a]
+            na = offs[a + 1] - k0
+            _pack_row(pk, nbr, k0, na, 0, 12, w, jj)
             if want:
-                if per:
-                    gx = dx - (L0 * np.floor(dx / L0 + 0.5) if L0 > 0.0 else 0.0)
-                    gy = dy - (L1 * np.floor(dy / L1 + 0.5) if L1 > 0.0 else 0.0)
-                    gz = dz - (L2 * np.floor(dz / L2 + 0.5) if L2 > 0.0 else 0.0)
-                    r2g = gx * gx + gy * gy + gz * gz
+                for k in range(na):
+                    w[12, k] = h[jj[k]]
+            if kid == 0 and not per:   # constants folded: the loop vectorises
+                if want:
+                    for k in range(na):
+                        _divcurl_terms(w, t, fl, jj, h, k, i, xi, yi, zi, vxi, vyi, vzi, ih, fi,
+                                       3, 0, False, True, box)
                 else:
-                    r2g = dx * dx + dy * dy + dz * dz
-                hj = h[j]
-                f = 0 if r2g < hj * hj else 1
-                flags[k] = f
-                nf += f
-            if per:
-                dx = min_image(dx, box[0])
-                dy = min_image(dy, box[1])
-                dz = min_image(dz, box[2])
-            r = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if r == 0.0:
-                continue
-            q = r * ih
-            # q >= 1 gives F = 0 (adds +-0.0: the sums of the branchy loop, bitwise)
-            F = pk[j, 11] * fi * _dshape_masked(q, ndim, kid) / r
-            ux = vxi - pk[j, 3]
-            uy = vyi - pk[j, 4]
-            uz = vzi - pk[j, 5]
-            dv += (ux * dx + uy * dy + uz * dz) * F
-            cx += (uy * dz - uz * dy) * F
-            cy += (uz * dx - ux * dz) * F
-            cz += (ux * dy - uy * dx) * F
-        s = -1.0 / (omega[i] * rho[i]) if rho[i] > 0.0 else 0.0
-        divv[i] = s * dv
-        curlv[i] = abs(s) * math.sqrt(cx * cx + cy * cy + cz * cz)
-        den = abs(divv[i]) + curlv[i] + 1e-4 * cs[i] * 2.0 * ih
-        fbal[i] = abs(divv[i]) / den if den > 0.0 else 1.0
-        if want:
-            nflag[a] = nf
+                    for k in range(na):
+                        _divcurl_terms(w, t, fl, jj, h, k, i, xi, yi, zi, vxi, vyi, vzi, ih, fi,
+                                       3, 0, False, False, box)
+            else:
+                for k in range(na):
+                    _divcurl_terms(w, t, fl, jj, h, k, i, xi, yi, zi, vxi, vyi, vzi, ih, fi,
+                                   ndim, kid, per, want, box)
+            dv = _lane_sum(t[0], na)
+            cx = _lane_sum(t[1], na)
+            cy = _lane_sum(t[2], na)
+            cz = _lane_sum(t[3], na)
+            s = -1.0 / (omega[i] * rho[i]) if rho[i] > 0.0 else 0.0
+            divv[i] = s * dv
+            curlv[i] = abs(s) * math.sqrt(cx * cx + cy * cy + cz * cz)
+            den = abs(divv[i]) + curlv[i] + 1e-4 * cs[i] * 2.0 * ih
+            fbal[i] = abs(divv[i]) / den if den > 0.0 else 1.0
+            if want:
+                nf = 0
+                for k in range(na):
+                    flags[k0 + k] = fl[k]
+                    nf += fl[k]
+                nflag[a] = nf
+
+
+def n_chunks():
+    """Work chunks of the packed pair loops (each allocates its scratch rows once): 16 per
+    thread, for load balance (results do not depend on it)."""
+    return 16 * get_num_threads()
 
 
 def _arr(x, n, name):
@@ -523,7 +611,7 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     def divcurl(tg, o, nb, fl=none8, nf=none64):
         if packed:
             _divcurl_packed(tg, pk, rho, omega, cs, o, nb, int(ndim), int(kid), boxa, divv, curlv,
-                            fbal, h, fl, nf)
+                            fbal, h, fl, nf, n_chunks())
         else:
             _divcurl(tg, pos, vel, mass, invh, fac, rho, omega, cs, o, nb, int(ndim), int(kid), boxa,
                      divv, curlv, fbal)
@@ -555,7 +643,7 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
         else:
             eoffs, enbr = np.zeros(targets.shape[0] + 1, dtype=np.int64), none64
         _forces_packed(targets, pk, offs, nbr, eoffs, enbr, int(ndim), int(kid), boxa, float(beta),
-                       acc, dudt, vsig)
+                       acc, dudt, vsig, n_chunks())
     else:
         _forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u,
                 offs, nbr, int(ndim), int(kid), boxa, int(visc_form), float(beta), cond, acc,
