@@ -767,18 +767,24 @@ def _interact_g32(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, se
 
 
 @njit(cache=True)
-def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
-                leaf, wk, mass, com, quad, multipole, G, pp_max, f32):
-    """Target groups c, c + nchunk, ... (own buffers; writes only their particles' slots).
+def _tree_chunk(c, nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, start, count,
+                nxt, leaf, wk, mass, com, quad, multipole, G, pp_max, f32):
+    """Target groups gsel[k] for the k of chunk c: a contiguous run of the groups with
+    active targets, in Morton order, so consecutive walks share most of their node data
+    in cache (interleaved chunks, c, c + nchunk, ..., measured ~25% slower at N = 1e5: the
+    cells' multipoles came from L3). Own buffers; writes only its particles' slots.
     A group is a run of Morton-consecutive particles gof[g]:gof[g+1]; its box is the tight
     box of all its particles."""
-    ngroups = gof.shape[0] - 1
+    m = gsel.shape[0]
+    k0 = c * m // nchunk
+    k1 = (c + 1) * m // nchunk
     cells = np.empty(nxt.shape[0], dtype=np.int64)   # room for every node (see _walk_g)
     leafs = np.empty(nxt.shape[0], dtype=np.int64)
     cbuf = np.empty((1024, 10), dtype=np.float32)
     sbuf = np.empty((2048, 5))
     cap = 16
-    for g in range(c, ngroups, nchunk):
+    for k in range(k0, k1):
+        g = gsel[k]
         cap = max(cap, gof[g + 1] - gof[g])
     tx = np.empty(cap)
     ty = np.empty(cap)
@@ -792,7 +798,8 @@ def _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, co
     t32 = np.empty((8, (cap + 7) // 8 * 8), dtype=np.float32)
     sb32 = np.empty((2048, 5), dtype=np.float32)
     fl = np.empty(16 * ((cap + 7) // 8 * 8), dtype=np.uint8)
-    for g in range(c, ngroups, nchunk):
+    for k in range(k0, k1):
+        g = gsel[k]
         nt = 0
         g0 = np.inf
         g1 = np.inf
@@ -878,15 +885,16 @@ def _target_groups(start, count, leaves, gmax):
 
 
 @njit(cache=True, parallel=True)
-def _tree_self(gof, spos, smass, seps, active_s, start, count, nxt, leaf, wk, mass, com,
-               quad, multipole, G, nchunk, pp_max, f32, acc, pot):
-    """Groups in nchunk interleaved chunks (a group's result does not depend on its chunk).
+def _tree_self(gof, gsel, spos, smass, seps, active_s, start, count, nxt, leaf, wk, mass,
+               com, quad, multipole, G, nchunk, pp_max, f32, acc, pot):
+    """The groups gsel in nchunk contiguous chunks (a group's result does not depend on its
+    chunk).
     acc, pot: zeroed outputs, allocated by the caller: this runs with a parallel chunk
     size of 1, under which an array expression here (np.zeros) would become a parfor
     scheduled one element at a time (measured: 1.6 ms of overhead at N = 1649)."""
     for c in prange(nchunk):
-        _tree_chunk(c, nchunk, gof, acc, pot, spos, smass, seps, active_s, start, count, nxt,
-                    leaf, wk, mass, com, quad, multipole, G, pp_max, f32)
+        _tree_chunk(c, nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, start, count,
+                    nxt, leaf, wk, mass, com, quad, multipole, G, pp_max, f32)
 
 
 @njit(cache=True, parallel=True)
@@ -1021,10 +1029,14 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     # chunk costs ~5 us to schedule (small active sets of individual time steps)
     nth = int(get_num_threads())
     nact = n if active is None else int(np.count_nonzero(act_s))
-    nchunk = max(1, min(gof.shape[0] - 1, 32 * nth, max(2 * nth, nact // 8)))
+    if active is None:
+        gsel = np.arange(gof.shape[0] - 1, dtype=np.int64)
+    else:   # the groups with active targets
+        gsel = np.flatnonzero(np.logical_or.reduceat(act_s, gof[:-1])).astype(np.int64)
+    nchunk = max(1, min(gsel.shape[0], 32 * nth, max(2 * nth, nact // 8)))
     old = numba.set_parallel_chunksize(1)  # dynamic scheduling: threads stay balanced
     try:
-        _tree_self(gof, tree.spos, tree.smass, seps, act_s, tree.start, tree.count, tree.next,
+        _tree_self(gof, gsel, tree.spos, tree.smass, seps, act_s, tree.start, tree.count, tree.next,
                    tree.leaf, wk, tree.mass, tree.com, tree.quad, int(multipole), float(G),
                    nchunk, int(TUNE["pp_max"]), bool(TUNE["float32"]), acc_s, pot_s)
     finally:
