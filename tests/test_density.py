@@ -242,7 +242,7 @@ def test_kernel_sums_in_fixed_lanes(kid):
     from sphsim.physics.density import _ksum_r, _lane_sum, LANES
     from numba import njit
     from sphsim.physics.kernels import kernel_dshape, kernel_norm, kernel_shape
-    lane_sum = njit(lambda t, n: _lane_sum(t, n))
+    lane_sum = njit(lambda t, r, n: _lane_sum(t, r, n))
 
     def lanes(t):
         s = [0.0] * LANES
@@ -255,9 +255,9 @@ def test_kernel_sums_in_fixed_lanes(kid):
         r = rng.uniform(0.0, 1.2 * H, n)
         r2 = r * r
         m = rng.uniform(0.5, 1.5, n)
-        t1 = np.empty(n)
-        t2 = np.empty(n)
-        rho, drho, cnt = _ksum_r(r, r2, m, n, H, 3, kid, t1, t2)
+        tt = np.empty((2, n))
+        rho, drho, cnt = _ksum_r(r, r2, m, n, H, 3, kid, tt)
+        t1, t2 = tt
         q = r * (1.0 / H)
         inside = (r2 < H * H) & (q < 1.0)
         w = np.array([kernel_shape(x, 3, kid) if k else 0.0 for x, k in zip(q, inside)])
@@ -265,7 +265,7 @@ def test_kernel_sums_in_fixed_lanes(kid):
         a = m * w
         b = m * (3 * w + q * dw)
         assert np.array_equal(t1, a) and np.allclose(t2, b, rtol=1e-15, atol=0)
-        assert lane_sum(t1, n) == lanes(t1) and lane_sum(t2, n) == lanes(t2)
+        assert lane_sum(tt, 0, n) == lanes(t1) and lane_sum(tt, 1, n) == lanes(t2)
         assert cnt == int(inside.sum())
         c = kernel_norm(3, kid)
         for got, terms in ((rho, a), (-drho * H, b)):

@@ -59,8 +59,8 @@ LANES = 8  # partial sums of the kernel sums (term k into lane k % LANES)
 
 
 @njit(cache=True, inline="always")
-def _lane_sum(t, n):
-    """sum of t[:n] in LANES = 8 fixed partial sums (term k into lane k % 8, in list order),
+def _lane_sum(t, row, n):
+    """sum of t[row, :n] in LANES = 8 fixed partial sums (term k into lane k % 8, in list order),
     combined pairwise at the end.  A fixed order, so the same list gives the same bits on
     any thread count and machine; eight independent chains, so it runs at the adder's
     throughput instead of its latency."""
@@ -75,41 +75,41 @@ def _lane_sum(t, n):
     nb = n // 8
     for b in range(nb):
         k = 8 * b
-        s0 += t[k]
-        s1 += t[k + 1]
-        s2 += t[k + 2]
-        s3 += t[k + 3]
-        s4 += t[k + 4]
-        s5 += t[k + 5]
-        s6 += t[k + 6]
-        s7 += t[k + 7]
+        s0 += t[row, k]
+        s1 += t[row, k + 1]
+        s2 += t[row, k + 2]
+        s3 += t[row, k + 3]
+        s4 += t[row, k + 4]
+        s5 += t[row, k + 5]
+        s6 += t[row, k + 6]
+        s7 += t[row, k + 7]
     k = 8 * nb
     r = n - k
     if r > 0:
-        s0 += t[k]
+        s0 += t[row, k]
     if r > 1:
-        s1 += t[k + 1]
+        s1 += t[row, k + 1]
     if r > 2:
-        s2 += t[k + 2]
+        s2 += t[row, k + 2]
     if r > 3:
-        s3 += t[k + 3]
+        s3 += t[row, k + 3]
     if r > 4:
-        s4 += t[k + 4]
+        s4 += t[row, k + 4]
     if r > 5:
-        s5 += t[k + 5]
+        s5 += t[row, k + 5]
     if r > 6:
-        s6 += t[k + 6]
+        s6 += t[row, k + 6]
     return ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
 
 
 @njit(cache=True)
-def _ksum_r(rb, r2b, mb, cnt_all, H, ndim, kid, t1, t2):
+def _ksum_r(rb, r2b, mb, cnt_all, H, ndim, kid, tt):
     """rho_sum(H), d rho_sum / dH and the neighbour count of one particle from its cached
     candidate distances rb[:cnt_all] (and their squares r2b; a candidate counts when
     r2 < H^2 and r / H < 1) and masses mb.
 
     Two passes: the terms m_j w(q_j) and m_j (d w + q w') are written to the scratch rows
-    t1, t2 by a loop without branches or reductions (so it vectorises: the sqrt is taken
+    tt[0], tt[1] by a loop without branches or reductions (so it vectorises: the sqrt is taken
     once per candidate by the caller), then summed by ``_lane_sum`` in a fixed order."""
     invh = 1.0 / H
     H2 = H * H
@@ -127,8 +127,8 @@ def _ksum_r(rb, r2b, mb, cnt_all, H, ndim, kid, t1, t2):
             t = 1.0 - q
             w = ((1.0 - 6.0 * q * q + 6.0 * q * q * q) * fn + (2.0 * t * t * t) * ff) * fi
             dw = ((-12.0 * q + 18.0 * q * q) * fn + (-6.0 * t * t) * ff) * fi
-            t1[k] = mb[k] * w
-            t2[k] = mb[k] * (ndim * w + q * dw)
+            tt[0, k] = mb[k] * w
+            tt[1, k] = mb[k] * (ndim * w + q * dw)
             cnt += int(fi)
     else:
         for k in range(cnt_all):
@@ -141,10 +141,10 @@ def _ksum_r(rb, r2b, mb, cnt_all, H, ndim, kid, t1, t2):
                     w = kernel_shape(q, ndim, kid)
                     dw = kernel_dshape(q, ndim, kid)
                     cnt += 1
-            t1[k] = mb[k] * w
-            t2[k] = mb[k] * (ndim * w + q * dw)
-    rs = _lane_sum(t1, cnt_all)
-    drs = -_lane_sum(t2, cnt_all)
+            tt[0, k] = mb[k] * w
+            tt[1, k] = mb[k] * (ndim * w + q * dw)
+    rs = _lane_sum(tt, 0, cnt_all)
+    drs = -_lane_sum(tt, 1, cnt_all)
     c = kernel_norm(ndim, kid)
     hd = invh ** ndim
     return c * rs * hd, c * drs * hd * invh, cnt
@@ -152,10 +152,10 @@ def _ksum_r(rb, r2b, mb, cnt_all, H, ndim, kid, t1, t2):
 
 @njit(cache=True, inline="always")
 def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, adaptive,
-               rb, t1, t2):
+               rb, tt):
     """Root H of one particle from its squared candidate distances r2b[:nc] (masses mb),
-    starting from H0 within the candidate radius rsa (see module docstring).  rb, t1, t2:
-    scratch rows of length >= nc (rb receives the distances).
+    starting from H0 within the candidate radius rsa (see module docstring).  rb (receives
+    the distances) and tt (2 rows): scratch of length >= nc.
 
     Returns ``(H, rho, omega, nneigh, status)``; for ``ST_MORE`` only H (the next guess)
     is meaningful; with ``adaptive=False`` H is the input (min(H0, rsa)) and omega = 1."""
@@ -163,14 +163,14 @@ def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, a
         rb[k] = math.sqrt(r2b[k])
     Hc = min(H0, rsa)
     if not adaptive:
-        r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, t1, t2)
+        r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, tt)
         return Hc, r_, 1.0, c_, ST_DONE
     lo = 0.0
     hi = np.inf
     st = ST_DONE
     Hn = Hc
     for it in range(max_iter):
-        r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, t1, t2)
+        r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, tt)
         target = mi * etad / Hc ** ndim
         f = r_ - target
         fp = dr_ + ndim * target / Hc
@@ -199,7 +199,7 @@ def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, a
             break
         Hc = Hn
     Hc = Hn
-    r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, t1, t2)
+    r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, tt)
     om = 1.0 + Hc * dr_ / (ndim * r_) if r_ > 0.0 else 1.0
     if st == ST_CAPPED or not (om > 0.05) or not math.isfinite(om):
         om = 1.0
@@ -235,7 +235,7 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
             r2b[k] = dx * dx + dy * dy + dz * dz
             mb[k] = mass[j]
         Hw, r_, om, c_, st = _solve_one(r2b, mb, nc, mass[i], H[i], rsearch[a], etad, ndim,
-                                        kid, tol, max_iter, hmax, adaptive, wk[0], wk[1], wk[2])
+                                        kid, tol, max_iter, hmax, adaptive, wk[0], wk[1:])
         if adaptive:
             H[i] = Hw
         if st != ST_MORE:
@@ -249,7 +249,7 @@ def _solve(active, pos, mass, H, rsearch, offs, nbr, eta, ndim, kid, box, tol, m
 def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, nxt, leaf,
                 start, count, bmin, bmax, box, slack, periodic, H, etad, ndim, kid, tol,
                 max_iter, hmax, adaptive, rho, omega, nneigh, status, out, o0, cap, qstart,
-                qcnt, base, cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, t1, t2, rH, rr,
+                qcnt, base, cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt, rH, rr,
                 ro, rn, rs, rw, rm):
     """Gather and solve one group of queries gs..ge-1 (row qrow[k], particle act[row]):
     one tree walk for the group, candidates packed in ascending original index, then per
@@ -315,7 +315,7 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
                 dz = min_image(q2 - pz[c], L2)
                 r2b[t] = dx * dx + dy * dy + dz * dz
         Hw, r_, om, c_, st = _solve_one(r2b, mb, m, mass[i], H[i], ri, etad, ndim, kid, tol,
-                                        max_iter, hmax, adaptive, rb, t1, t2)
+                                        max_iter, hmax, adaptive, rb, tt)
         t0 = k - gs
         rH[t0] = Hw
         rr[t0] = r_
@@ -359,7 +359,7 @@ def _cand_bufs(n):
     """Per-chunk candidate buffers of ``_dens_group`` for n candidates."""
     return (np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n),
             np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n),
-            np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n), np.empty(n))
+            np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty((2, n)))
 
 
 @njit(cache=True, parallel=True)
@@ -374,7 +374,7 @@ def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh,
         if gnext[c] < 0:
             continue
         n = max(ccap[c], 64)
-        cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, t1, t2 = _cand_bufs(n)
+        cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt = _cand_bufs(n)
         rH = np.empty(gmax)
         rr = np.empty(gmax)
         ro = np.empty(gmax)
@@ -393,11 +393,11 @@ def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh,
                             order, nxt, leaf, start, count, bmin, bmax, box, slack, periodic,
                             H, etad, ndim, kid, tol, max_iter, hmax, adaptive, rho, omega,
                             nneigh, status, out, c * cap + used, cap - used, qstart, qcnt, base,
-                            cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, t1, t2, rH, rr,
+                            cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt, rH, rr,
                             ro, rn, rs, rw, rm)
             if u <= -2:
                 n = max(2 * n, -u)
-                cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, t1, t2 = _cand_bufs(n)
+                cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt = _cand_bufs(n)
                 continue
             if u < 0:
                 gnext[c] = p

@@ -395,10 +395,10 @@ def _forces_packed(targets, pk, offs, nbr, eoffs, enbr, ndim, kid, box, beta, ac
             vs = ci
             for k in range(na):
                 vs = max(vs, t[4, k])
-            acc[i, 0] = _lane_sum(t[0], na)
-            acc[i, 1] = _lane_sum(t[1], na)
-            acc[i, 2] = _lane_sum(t[2], na)
-            dudt[i] = _lane_sum(t[3], na)
+            acc[i, 0] = _lane_sum(t, 0, na)
+            acc[i, 1] = _lane_sum(t, 1, na)
+            acc[i, 2] = _lane_sum(t, 2, na)
+            dudt[i] = _lane_sum(t, 3, na)
             vsig[i] = vs
 
 
@@ -458,10 +458,10 @@ def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv
                 for k in range(na):
                     _divcurl_terms(w, t, fl, jj, h, k, i, xi, yi, zi, vxi, vyi, vzi, ih, fi,
                                    ndim, kid, per, want, box)
-            dv = _lane_sum(t[0], na)
-            cx = _lane_sum(t[1], na)
-            cy = _lane_sum(t[2], na)
-            cz = _lane_sum(t[3], na)
+            dv = _lane_sum(t, 0, na)
+            cx = _lane_sum(t, 1, na)
+            cy = _lane_sum(t, 2, na)
+            cz = _lane_sum(t, 3, na)
             s = -1.0 / (omega[i] * rho[i]) if rho[i] > 0.0 else 0.0
             divv[i] = s * dv
             curlv[i] = abs(s) * math.sqrt(cx * cx + cy * cy + cz * cz)
