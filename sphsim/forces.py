@@ -175,10 +175,12 @@ class ForceCalculator:
             t0 = _t.perf_counter()
             act = self._gactive
             cand = []
+            xtra = []   # (active steps) the one-sided inactive neighbours of the solved rows
             h, rho, omega, nn = density.compute_density(
                 tree, gas.pos, gas.mass, gas.h, self.ndim, self.kid, float(self.hcfg["n_neighbours"]), self.box,
                 adaptive=self.hcfg["smoothing"] == "adaptive", tol=float(self.hcfg["h_tolerance"]),
-                lists_out=cand, **({} if act is None else dict(active=act, rho=gas.rho, omega=gas.omega)))
+                lists_out=cand, **({} if act is None else dict(active=act, rho=gas.rho, omega=gas.omega,
+                                                                 extra_out=xtra)))
             # (solved particles, their gather rows r < H_i) for the limiter's neighbour lists
             self.candidates = ((np.arange(gas.n, dtype=np.int64) if act is None else np.flatnonzero(act)),
                                cand[0][0], cand[0][1]) if cand else None
@@ -191,13 +193,21 @@ class ForceCalculator:
             t0 = _t.perf_counter()
             gas.P, gas.cs = eos.compute_eos(gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
             v = self.vcfg
-            # the density solver's gather rows serve hydro (their one-sided pairs added there)
-            rows = {"gather_rows": cand[0]} if (cand and act is None) else {}
+            # the density solver's gather rows serve hydro (their one-sided pairs added there;
+            # for an active subset from the solver's one-sided inactive neighbours and the
+            # transposed gather rows), so hydro needs no tree walk of its own
+            if act is None:
+                rows = {"gather_rows": cand[0]} if cand else {}
+            else:
+                rows = dict(active=act, balsara_prev=self._balsara_prev(gas))
+                if cand and xtra:
+                    eo, en = T.symmetric_active_rows(cand[0], xtra[0], self.candidates[0], gas.pos,
+                                                     gas.h, self.box)
+                    rows["active_rows"] = (cand[0][0], cand[0][1], eo, en)
             a_h, dudt, vsig, divv, curlv = hydro.hydro_forces(
                 tree, gas.pos, vel, gas.mass, gas.h, gas.rho, gas.P, gas.cs, gas.omega, gas.alpha,
                 self.ndim, self.kid, self.box, visc_form=0 if v["form"] == "signal" else 1, beta=float(v["beta"]),
-                balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u,
-                **(rows if act is None else dict(active=act, balsara_prev=self._balsara_prev(gas))))
+                balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u, **rows)
             acc += a_h
             gas.dudt = dudt if e["type"] == "adiabatic" else np.zeros(n)
             gas.vsig, gas.divv = vsig, divv

@@ -402,3 +402,60 @@ def test_gather_rows_with_one_sided_extras_equal_the_symmetric_rows(ndim, box, n
     for i in range(n):
         row = np.sort(np.concatenate([gidx[gofs[i]:gofs[i + 1]], ei[eo[i]:eo[i + 1]]]))
         assert np.array_equal(row, sym[1][sym[0][i]:sym[0][i + 1]])
+
+
+@pytest.mark.parametrize("ndim,box,nn,frac", [(3, [0, 0, 0], 58, 0.3), (3, [1, 1, 1], 58, 0.6),
+                                              (2, [1, 1, 0], 20, 0.4), (3, [0, 0, 0], 58, 1.0)])
+def test_active_rows_from_the_density_solve_equal_the_symmetric_rows(ndim, box, nn, frac):
+    """Individual steps: the active particles' symmetric rows built from the density solve
+    (its gather rows, its one-sided inactive neighbours, and the transposed gather rows;
+    no second tree walk) hold exactly the rows of ``neighbours_symmetric_subset``, with no
+    pair twice, and give the same forces to round-off (vsig, a max, bitwise).  h varies by
+    +-10% around the converged values (a step's change) and the first third of the
+    particles is clustered, so many pairs are one-sided; frac = 1.0: one inactive
+    particle."""
+    from sphsim.physics.density import compute_density as cd
+    from sphsim.physics.tree import neighbours_symmetric_subset, symmetric_active_rows
+    box = np.array(box, float)
+    rng = np.random.default_rng(8)
+    pos, vel, mass, u = random_gas(2000 if ndim == 3 else 900, ndim, box, 22)
+    n = len(mass)
+    pos[: n // 3, :ndim] *= 0.3
+    tree, h, rho, om, P, cs = setup(pos, mass, ndim, box, nn, u=u)
+    h = h * (1.0 + 0.2 * (rng.uniform(size=n) - 0.5))
+    act = rng.uniform(size=n) < frac
+    act[0] = False
+    tree = build_tree(pos, mass, ndim, hsml=h)
+    lists, extra = [], []
+    h2, rho2, om2, _ = cd(tree, pos, mass, h, ndim, 0, nn, box, active=act, rho=rho, omega=om,
+                          lists_out=lists, extra_out=extra)
+    assert lists and extra
+    ai = np.flatnonzero(act)
+    eo, en = symmetric_active_rows(lists[0], extra[0], ai, pos, h2, box)
+    go, gi = lists[0]
+    rows, ro, ri = neighbours_symmetric_subset(tree, h2, ai, box)
+    ref_rows = {int(r): ri[ro[a]:ro[a + 1]] for a, r in enumerate(rows)}
+    n_extra = 0
+    for a, i in enumerate(ai):
+        row = np.concatenate([gi[go[a]:go[a + 1]], en[eo[a]:eo[a + 1]]])
+        assert np.array_equal(np.sort(row), ref_rows[int(i)])   # same set, none twice
+        n_extra += eo[a + 1] - eo[a]
+    assert n_extra > 0.05 * gi.shape[0]
+    P2, cs2 = compute_eos(rho2, u, 2, gamma=5 / 3)
+    alpha = rng.uniform(0.1, 1.0, n)
+    prev = (rng.normal(size=n), np.abs(rng.normal(size=n)))
+    kw = dict(visc_form=0, beta=2.0, balsara=True, active=act, balsara_prev=prev)
+    ref = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, ndim, 0, box, **kw)
+    new = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, ndim, 0, box,
+                       active_rows=(go, gi, eo, en), **kw)
+    scale = np.abs(ref[0]).max()
+    assert np.allclose(new[0], ref[0], rtol=0, atol=1e-12 * scale)
+    assert np.allclose(new[1], ref[1], rtol=0, atol=1e-12 * np.abs(ref[1]).max())
+    assert np.array_equal(new[2], ref[2])
+    assert np.allclose(new[3], ref[3], rtol=1e-12, atol=1e-12 * np.abs(ref[3]).max())
+    # the generic loops (alpha/beta viscosity) take the rows merged
+    kw["visc_form"] = 1
+    ref = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, ndim, 0, box, **kw)
+    new = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, ndim, 0, box,
+                       active_rows=(go, gi, eo, en), **kw)
+    assert np.allclose(new[0], ref[0], rtol=0, atol=1e-12 * np.abs(ref[0]).max())

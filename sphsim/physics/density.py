@@ -7,7 +7,9 @@ For each particle i we solve (Springel & Hernquist 2002; Price 2012, sec. 4, eqs
 
 i.e. the root of  f(H) = rho_sum(H) - m_i (eta / H)^d,  with Newton-Raphson
 (f'(H) = d rho_sum/dH + d m_i eta^d / H^(d+1)) safeguarded by bisection on a bracket
-[lo, hi] with f(lo) < 0 < f(hi), to relative tolerance ``tol`` in H.  The grad-h term is
+[lo, hi] with f(lo) < 0 < f(hi), until the step is below tol H / 4; the H returned is the
+last one the sums were taken at (so rho, Omega are exactly its kernel sums, and H is within
+about tol / 4 of the root).  The grad-h term is
 (Price 2012 eq. 31)
 
     Omega_i = 1 - (dH_i/drho_i) sum_j m_j dW_ij(H_i)/dH_i
@@ -168,7 +170,7 @@ def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, a
     lo = 0.0
     hi = np.inf
     st = ST_DONE
-    Hn = Hc
+    Hn = -1.0   # -1: the last sums are not at Hc
     for it in range(max_iter):
         r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, tt)
         target = mi * etad / Hc ** ndim
@@ -195,11 +197,16 @@ def _solve_one(r2b, mb, nc, mi, H0, rsa, etad, ndim, kid, tol, max_iter, hmax, a
                 return min(g, 2.0 * rsa, hmax), 0.0, 1.0, 0, ST_MORE
             else:
                 Hn = min(2.0 * Hc, rsa, hmax)
-        if abs(Hn - Hc) < tol * Hc:
+        if abs(Hn - Hc) < 0.25 * tol * Hc:
+            # converged: keep the point the sums were taken at (its distance to the root
+            # is about |Hn - Hc| < tol Hc / 4), so rho and Omega need no further kernel sum
+            Hn = Hc
             break
         Hc = Hn
-    Hc = Hn
-    r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, tt)
+        Hn = -1.0
+    if Hn != Hc:
+        Hc = Hn if Hn > 0.0 else Hc
+        r_, dr_, c_ = _ksum_r(rb, r2b, mb, nc, Hc, ndim, kid, tt)
     om = 1.0 + Hc * dr_ / (ndim * r_) if r_ > 0.0 else 1.0
     if st == ST_CAPPED or not (om > 0.05) or not math.isfinite(om):
         om = 1.0
@@ -250,7 +257,7 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
                 start, count, bmin, bmax, box, slack, periodic, H, etad, ndim, kid, tol,
                 max_iter, hmax, adaptive, rho, omega, nneigh, status, out, o0, cap, qstart,
                 qcnt, base, cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt, rH, rr,
-                ro, rn, rs, rw, rm):
+                ro, rn, rs, rw, rm, sx2, ps, sc, rx, qx):
     """Gather and solve one group of queries gs..ge-1 (row qrow[k], particle act[row]):
     one tree walk for the group, candidates packed in ascending original index, then per
     query its candidates within qr[k] (the arithmetic of ``tree.neighbours_gather`` and of
@@ -258,7 +265,13 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
     gather row at the final H (r_ij < H_i, ascending) appended to out[o0 : o0 + cap].
     Results are committed only when the whole group fits (so a group redone in the next
     wave starts from the same H).  Returns the slots used, -1 (no room) or -2 - nc
-    (candidate buffers too small)."""
+    (candidate buffers too small).
+
+    With ``sx2`` (per tree slot j: h_j^2 of an inactive particle, -1 for an active one; a
+    zero-length array: off), each row is followed by the query's one-sided inactive
+    neighbours, every inactive j with H_i <= r_ij < h_j (ascending; their count in qx[row];
+    the walk must then use the node maxima of h, ``nh = tree.hmax``), so that with
+    ``symmetric_active_rows`` the symmetric rows need no second tree walk."""
     lo0, lo1, lo2, hi0, hi1, hi2, R = group_box(gs, ge, qpos, qr)
     nc = group_walk(lo0, lo1, lo2, hi0, hi1, hi2, R, spos, sh, nh, order, nxt, leaf, start,
                     count, bmin, bmax, box, slack, cj, co)
@@ -275,6 +288,10 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
         pz[k] = spos[j, 2]
         pm[k] = smass[j]
         po[k] = order[j]
+    want_sym = sx2.shape[0] > 0
+    if want_sym:
+        for k in range(nc):
+            ps[k] = sx2[cj[k]]
     used = 0
     for k in range(gs, ge):
         i = act[qrow[k]]
@@ -300,9 +317,17 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
                 r2t[c] = dx * dx + dy * dy + dz * dz
         ri2 = ri * ri
         m = 0
-        for c in range(nc):   # compress: the candidates within ri (one store each)
-            cc[m] = c
-            m += r2t[c] < ri2
+        ns = 0
+        if want_sym:   # and the candidates whose own h_j reaches the query (inactive j)
+            for c in range(nc):
+                cc[m] = c
+                m += r2t[c] < ri2
+                sc[ns] = c
+                ns += r2t[c] < ps[c]
+        else:
+            for c in range(nc):   # compress: the candidates within ri (one store each)
+                cc[m] = c
+                m += r2t[c] < ri2
         for t in range(m):
             c = cc[t]
             r2b[t] = r2t[c]
@@ -324,10 +349,11 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
         rs[t0] = st
         rw[t0] = o0 + used
         rm[t0] = 0
+        rx[t0] = 0
         if st == ST_MORE:
             continue
         Hf = Hw if adaptive else H[i]
-        if used + m > cap:
+        if used + m + ns > cap:
             return -1
         w = o0 + used
         h2 = Hf * Hf
@@ -337,6 +363,14 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
             out[w + e] = po[c]
             e += r2t[c] < h2
         rm[t0] = e
+        if want_sym:
+            x = 0
+            for t in range(ns):
+                c = sc[t]
+                out[w + e + x] = po[c]
+                x += r2t[c] >= h2
+            rx[t0] = x
+            e += x
         used += e
     for k in range(gs, ge):
         a = qrow[k]
@@ -350,7 +384,9 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
             nneigh[i] = rn[t0]
         status[a] = rs[t0]
         qstart[a] = base + rw[t0]
-        qcnt[a] = rm[t0]
+        qcnt[a] = rm[t0] + rx[t0]
+        if want_sym:
+            qx[a] = rx[t0]
     return used
 
 
@@ -359,14 +395,15 @@ def _cand_bufs(n):
     """Per-chunk candidate buffers of ``_dens_group`` for n candidates."""
     return (np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n),
             np.empty(n), np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n),
-            np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty((2, n)))
+            np.empty(n), np.empty(n, dtype=np.int64), np.empty(n), np.empty((2, n)), np.empty(n),
+            np.empty(n, dtype=np.int64))
 
 
 @njit(cache=True, parallel=True)
 def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order,
                nxt, leaf, start, count, bmin, bmax, box, slack, H, etad, ndim, kid, tol,
                max_iter, hmax, adaptive, rho, omega, nneigh, status, out, cap, base, gnext,
-               ccap, qstart, qcnt):
+               ccap, qstart, qcnt, sx2, qx):
     """One wave of the fused gather + solve (scheduling as ``tree._nb_wave``)."""
     ng = gof.shape[0] - 1
     periodic = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
@@ -374,7 +411,7 @@ def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh,
         if gnext[c] < 0:
             continue
         n = max(ccap[c], 64)
-        cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt = _cand_bufs(n)
+        cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt, ps, sc = _cand_bufs(n)
         rH = np.empty(gmax)
         rr = np.empty(gmax)
         ro = np.empty(gmax)
@@ -382,6 +419,7 @@ def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh,
         rs = np.empty(gmax, dtype=np.int64)
         rw = np.empty(gmax, dtype=np.int64)
         rm = np.empty(gmax, dtype=np.int64)
+        rx = np.empty(gmax, dtype=np.int64)
         used = 0
         p = gnext[c]
         while True:
@@ -394,10 +432,10 @@ def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh,
                             H, etad, ndim, kid, tol, max_iter, hmax, adaptive, rho, omega,
                             nneigh, status, out, c * cap + used, cap - used, qstart, qcnt, base,
                             cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt, rH, rr,
-                            ro, rn, rs, rw, rm)
+                            ro, rn, rs, rw, rm, sx2, ps, sc, rx, qx)
             if u <= -2:
                 n = max(2 * n, -u)
-                cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt = _cand_bufs(n)
+                cj, co, px, py, pz, pm, po, r2t, r2b, mb, cc, rb, tt, ps, sc = _cand_bufs(n)
                 continue
             if u < 0:
                 gnext[c] = p
@@ -408,9 +446,11 @@ def _dens_wave(nchunk, B, gof, gmax, qpos, qr, qrow, act, mass, spos, smass, sh,
 
 
 def _fused_round(tree, pos, mass, H, active, rs, eta, ndim, kid, boxa, tol, max_iter, hmax,
-                 adaptive, rho, omega, nneigh):
+                 adaptive, rho, omega, nneigh, sx2=None):
     """Round 0 of the solve fused with the gather (``_dens_wave``).  Returns ``(status,
-    (offsets, idx))``: row a = the gather row at the final H of particle active[a]."""
+    (offsets, idx), extra)``: row a = the gather row at the final H of particle active[a];
+    with ``sx2`` (see ``_dens_group``) extra = ``(offsets, idx)`` of the one-sided inactive
+    neighbours of each row, else None."""
     from . import tree as T
     q = np.ascontiguousarray(pos[active])
     keys = T._morton_keys(q, tree.ndim, tree.centre[0], float(tree.half[0]))
@@ -419,8 +459,11 @@ def _fused_round(tree, pos, mass, H, active, rs, eta, ndim, kid, boxa, tol, max_
     rq = np.ascontiguousarray(np.abs(rs[perm]))
     gmax = T.GROUP_MAX
     gof = T._query_groups(qs, rq, gmax)
-    nh = np.zeros(tree.n_nodes)
+    want = sx2 is not None
+    nh = tree.hmax if want else np.zeros(tree.n_nodes)
     m = active.shape[0]
+    qx = np.zeros(m if want else 0, dtype=np.int64)
+    sx = sx2 if want else np.empty(0)
     status = np.zeros(m, dtype=np.int64)
     slack = T.query_slack(tree, qs, boxa)
     etad = eta ** ndim
@@ -429,9 +472,36 @@ def _fused_round(tree, pos, mass, H, active, rs, eta, ndim, kid, boxa, tol, max_
         _dens_wave(nchunk, B, gof, gmax, qs, rq, perm, active, mass, tree.spos, tree.smass,
                    tree.sh, nh, tree.order, tree.next, tree.leaf, tree.start, tree.count,
                    tree.bmin, tree.bmax, boxa, slack, H, etad, ndim, kid, tol, max_iter, hmax,
-                   adaptive, rho, omega, nneigh, status, buf, cap, base, gnext, ccap, qstart, qcnt)
-    lists = T.run_waves(wave, gof.shape[0] - 1, m, m, "within")
-    return status, lists
+                   adaptive, rho, omega, nneigh, status, buf, cap, base, gnext, ccap, qstart, qcnt,
+                   sx, qx)
+    lists = T.run_waves(wave, gof.shape[0] - 1, m, m, "sym_density" if want else "within")
+    if not want:
+        return status, lists, None
+    g, x = _split_rows(lists[0], lists[1], qx)
+    return status, g, x
+
+
+@njit(cache=True, parallel=True)
+def _split_rows(offs, idx, qx):
+    """Rows that end in qx[a] extra entries -> two CSR lists (heads, tails)."""
+    m = qx.shape[0]
+    go = np.empty(m + 1, dtype=np.int64)
+    xo = np.empty(m + 1, dtype=np.int64)
+    go[0] = 0
+    xo[0] = 0
+    for a in range(m):
+        go[a + 1] = go[a] + (offs[a + 1] - offs[a] - qx[a])
+        xo[a + 1] = xo[a] + qx[a]
+    gi = np.empty(go[m], dtype=np.int64)
+    xi = np.empty(xo[m], dtype=np.int64)
+    for a in prange(m):
+        s = offs[a]
+        ng = go[a + 1] - go[a]
+        for k in range(ng):
+            gi[go[a] + k] = idx[s + k]
+        for k in range(qx[a]):
+            xi[xo[a] + k] = idx[s + ng + k]
+    return (go, gi), (xo, xi)
 
 
 def _box3(box):
@@ -473,7 +543,7 @@ def initial_guess(pos, mass, ndim, box, eta):
 
 def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=True,
                     tol=1e-4, max_iter=50, h_max=None, search_factor=1.2, gather=None,
-                    active=None, rho=None, omega=None, lists_out=None):
+                    active=None, rho=None, omega=None, lists_out=None, extra_out=None):
     """Solve H_i and the kernel-sum density (see module docstring).
 
     Returns ``(h_new, rho, omega, nneigh)``.  ``h`` is the initial guess (entries <= 0 get one
@@ -493,6 +563,12 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
     ``tree.neighbours_gather(tree, pos, pos[solved], h[solved])``), when one gather round
     served every particle, so hydro (``hydro_forces(gather_rows=...)``) and the time-step
     limiter need no further tree walk.
+
+    ``extra_out`` (a list; with ``active`` and ``lists_out``): receives, together with
+    ``lists_out``, ``(offsets, idx)`` of the one-sided inactive neighbours of each solved
+    particle i: every inactive j with H_i <= r_ij < h_j (ascending), h_j the input ``h`` (and
+    the tree's h, which must be the same).  With the gather rows they give the active
+    particles' symmetric rows without a second tree walk (``tree.symmetric_active_rows``).
 
     Round 0 fuses the gather with the solve (``_dens_wave``: one tree walk per group of
     Morton-consecutive particles, each particle's candidates within ``search_factor * H``
@@ -555,13 +631,22 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
         hmax = np.inf
     active = active_idx
     sf = float(search_factor) if adaptive else 1.0
+    sx2 = None
+    if extra_out is not None and lists_out is not None and active_idx.shape[0] < n and fused:
+        # the one-sided inactive neighbours need the tree's h to be the inactive input h
+        ina = ~am[tree.order]
+        hs = H_in[tree.order]
+        if np.array_equal(tree.sh[ina], hs[ina]):
+            sx2 = np.where(ina, hs * hs, -1.0)
+    extra = None
     for _round in range(max(int(max_iter), 1)):
         rs = np.minimum(H[active] * sf, hmax) if adaptive else H[active].copy()
         if fused and _round == 0:
             # gather and solve in one pass; the lists are the gather rows at the final H
-            status, (offs, nbr) = _fused_round(tree, pos, mass, H, active, rs, eta, ndim, kid,
-                                               boxa, float(tol), int(max_iter), hmax,
-                                               bool(adaptive), rho, omega, nneigh)
+            status, (offs, nbr), extra = _fused_round(tree, pos, mass, H, active, rs, eta, ndim,
+                                                      kid, boxa, float(tol), int(max_iter),
+                                                      hmax, bool(adaptive), rho, omega, nneigh,
+                                                      sx2)
         else:
             offs, nbr = gather(pos, np.ascontiguousarray(pos[active]), rs, boxa)
             status = np.zeros(active.shape[0], dtype=np.int64)
@@ -578,6 +663,8 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
         more = status == ST_MORE
         if lists_out is not None and _round == 0 and not more.any():
             lists_out.append((np.asarray(offs, dtype=np.int64), np.asarray(nbr, dtype=np.int64)))
+            if extra is not None:
+                extra_out.append(extra)
         active = active[more]
         if active.shape[0] == 0:
             break

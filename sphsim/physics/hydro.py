@@ -518,7 +518,8 @@ def _active_index(active, n, name="active"):
 
 def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, box,
                  visc_form=0, beta=2.0, balsara=True, conductivity=0.0, u=None,
-                 neighbours=None, active=None, balsara_prev=None, gather_rows=None):
+                 neighbours=None, active=None, balsara_prev=None, gather_rows=None,
+                 active_rows=None):
     """Hydrodynamic accelerations and du/dt (see module docstring).
 
     Returns ``(acc (N,3), dudt (N,), vsig (N,), divv (N,), curlv (N,))``.
@@ -549,6 +550,13 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     recomputed from their own neighbour lists, which removes the second neighbour ring from
     the cost; the results then differ from the all-active call by the change of the
     neighbours' div v and curl v since their last step.
+
+    ``active_rows = (goffs, gidx, eoffs, enbr)`` (with ``active`` and ``balsara_prev`` or
+    ``balsara=False``; instead of ``neighbours``): row a of the active particles in
+    ascending order as its gather row (``density.compute_density``'s ``lists_out``)
+    followed by its extra row (``tree.symmetric_active_rows``), together the symmetric
+    row's set; div v / curl v run over the gather rows, the forces over both (results
+    equal to those of the symmetric rows to round-off).
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     vel = np.ascontiguousarray(vel, dtype=np.float64)
@@ -588,9 +596,19 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
             offs, nbr = neighbours
     else:
         targets = act
-        if neighbours is None:
+        if active_rows is not None and (balsara_prev is not None or not balsara):
+            offs, nbr, aeoffs, aenbr = (np.asarray(x, dtype=np.int64) for x in active_rows)
+            if offs.shape[0] != act.shape[0] + 1 or aeoffs.shape[0] != act.shape[0] + 1:
+                raise ValueError("hydro_forces: active_rows must hold one row per active particle")
+            if not packed:   # the generic loops take one row per target
+                from .tree import concat_rows
+                offs, nbr = concat_rows(offs, nbr, aeoffs, aenbr)
+                active_rows = None
+        elif neighbours is None:
+            active_rows = None
             targets, offs, nbr = _symmetric_rows(tree, h, act, boxa)
         else:
+            active_rows = None
             offs, nbr = neighbours
     offs = np.asarray(offs, dtype=np.int64)
     nbr = np.asarray(nbr, dtype=np.int64)
@@ -640,6 +658,8 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
         if gather_rows is not None:
             from .tree import extra_rows
             eoffs, enbr = extra_rows(offs, nbr, flags, nflag)
+        elif act is not None and active_rows is not None:
+            eoffs, enbr = aeoffs, aenbr
         else:
             eoffs, enbr = np.zeros(targets.shape[0] + 1, dtype=np.int64), none64
         _forces_packed(targets, pk, offs, nbr, eoffs, enbr, int(ndim), int(kid), boxa, float(beta),

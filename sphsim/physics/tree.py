@@ -1099,7 +1099,7 @@ def _query_groups(q, r, gmax):
 
 
 GROUP_MAX = 32  # queries per group walk (measured best of 8-64 at N = 1e5)
-_EST = {"gather": 128.0, "sym": 96.0, "within": 80.0}
+_EST = {"gather": 128.0, "sym": 96.0, "within": 80.0, "sym_density": 96.0}
 
 
 def query_slack(tree: Tree, qpos, boxa) -> float:
@@ -1425,3 +1425,112 @@ def extra_rows(goffs, gidx, flags, nflag):
     ei = np.empty(int(foffs[-1]), dtype=np.int64)
     _extra_pairs(goffs, gidx, flags, foffs, ej, ei)
     return _extra_csr(ej, ei, n)
+
+
+@njit(cache=True, parallel=True)
+def _active_flags(goffs, gidx, active, rowof, pos, h, box, flags):
+    """flags[k] = 1 for entry k = particle i of gather row b (particle j = active[b]) when
+    i is active, i != j and j is not in i's own gather row: r2 >= h_i^2, with r2 computed
+    as ``density._dens_group`` does for query i (x_j - x_i, floor minimum image), so it is
+    bitwise the decision that built row i."""
+    m = active.shape[0]
+    L0 = box[0]
+    L1 = box[1]
+    L2 = box[2]
+    periodic = L0 > 0.0 or L1 > 0.0 or L2 > 0.0
+    for b in prange(m):
+        j = active[b]
+        xj = pos[j, 0]
+        yj = pos[j, 1]
+        zj = pos[j, 2]
+        for k in range(goffs[b], goffs[b + 1]):
+            i = gidx[k]
+            dx = xj - pos[i, 0]
+            dy = yj - pos[i, 1]
+            dz = zj - pos[i, 2]
+            if periodic:
+                dx -= L0 * np.floor(dx / L0 + 0.5) if L0 > 0.0 else 0.0
+                dy -= L1 * np.floor(dy / L1 + 0.5) if L1 > 0.0 else 0.0
+                dz -= L2 * np.floor(dz / L2 + 0.5) if L2 > 0.0 else 0.0
+            r2 = dx * dx + dy * dy + dz * dz
+            hi = h[i]
+            flags[k] = (rowof[i] >= 0) & (i != j) & (r2 >= hi * hi)
+
+
+@njit(cache=True)
+def _active_extra(goffs, gidx, xoffs, xidx, active, rowof, flags):
+    """Extra rows: row a = xidx's row a, then every flagged (row a needs active[b]) in b
+    order (ascending particle index)."""
+    m = active.shape[0]
+    cnt = np.zeros(m + 1, dtype=np.int64)
+    for b in range(m):
+        for k in range(goffs[b], goffs[b + 1]):
+            if flags[k]:
+                cnt[rowof[gidx[k]] + 1] += 1
+    eoffs = np.empty(m + 1, dtype=np.int64)
+    eoffs[0] = 0
+    for a in range(m):
+        eoffs[a + 1] = eoffs[a] + (xoffs[a + 1] - xoffs[a]) + cnt[a + 1]
+    enbr = np.empty(eoffs[m], dtype=np.int64)
+    cur = np.empty(m, dtype=np.int64)
+    for a in range(m):
+        w = eoffs[a]
+        for k in range(xoffs[a], xoffs[a + 1]):
+            enbr[w] = xidx[k]
+            w += 1
+        cur[a] = w
+    for b in range(m):
+        j = active[b]
+        for k in range(goffs[b], goffs[b + 1]):
+            if flags[k]:
+                a = rowof[gidx[k]]
+                enbr[cur[a]] = j
+                cur[a] += 1
+    return eoffs, enbr
+
+
+def symmetric_active_rows(gather_rows, extra_inactive, active, pos, h, box=None):
+    """The symmetric rows (every j with r_ij < max(h_i, h_j)) of the particles ``active``
+    (ascending original indices) as gather row + extra row, without a tree walk.
+
+    ``gather_rows`` = (offsets, idx): row a = every j with r_ij < h_i of i = active[a]
+    (``density.compute_density``'s ``lists_out``); ``extra_inactive`` = its ``extra_out``:
+    the inactive j with h_i <= r_ij < h_j.  The active j with h_i <= r_ij < h_j are those
+    whose own gather row holds i but that are not in row i (found by transposing the
+    gather rows; ``pos`` and ``h`` = the positions and the solved support radii the rows
+    were built with, ``box`` the period).  Returns ``(eoffs, enbr)``: extra row a = the inactive ones, then the
+    active ones, each ascending; gather row a followed by extra row a holds exactly the
+    set of ``neighbours_symmetric_subset``'s row for that particle (tested)."""
+    goffs, gidx = gather_rows
+    xoffs, xidx = extra_inactive
+    active = np.ascontiguousarray(active, dtype=np.int64)
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    h = np.ascontiguousarray(h, dtype=np.float64)
+    m = active.shape[0]
+    rowof = np.full(pos.shape[0], -1, dtype=np.int64)
+    rowof[active] = np.arange(m, dtype=np.int64)
+    flags = np.empty(gidx.shape[0], dtype=np.uint8)
+    _active_flags(goffs, gidx, active, rowof, pos, h, _box_arr(box), flags)
+    return _active_extra(goffs, gidx, xoffs, xidx, active, rowof, flags)
+
+
+@njit(cache=True, parallel=True)
+def _concat_fill(o1, i1, o2, i2, off, out):
+    for a in prange(off.shape[0] - 1):
+        w = off[a]
+        for k in range(o1[a], o1[a + 1]):
+            out[w] = i1[k]
+            w += 1
+        for k in range(o2[a], o2[a + 1]):
+            out[w] = i2[k]
+            w += 1
+
+
+def concat_rows(o1, i1, o2, i2):
+    """CSR rows a of (o1, i1) followed by rows a of (o2, i2)."""
+    o1 = np.asarray(o1, dtype=np.int64)
+    o2 = np.asarray(o2, dtype=np.int64)
+    off = o1 + o2
+    out = np.empty(int(off[-1]), dtype=np.int64)
+    _concat_fill(o1, np.asarray(i1, dtype=np.int64), o2, np.asarray(i2, dtype=np.int64), off, out)
+    return off, out
