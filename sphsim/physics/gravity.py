@@ -1017,9 +1017,12 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
             raise ValueError(f"active must be a boolean mask of length {n}")
         act_s = _gather(a, tree.order)
     theta = float(theta) / (OPEN_SCALE if tree.ndim == 3 else OPEN_SCALE_2D)
-    # small N: a 32-particle group would be a sizeable part of the system (over-conservative
-    # opening, no gain); groups shrink to single leaves below N ~ 256 x 2
-    gmax = max(1, min(int(TUNE["group"]), n // 256))
+    # groups of up to 32 particles, at most N / 64: a bigger group at small N opens more
+    # nodes (smaller errors, and the errors depend less on theta), but the float32 pair pass
+    # over the opened leaves costs less than the walks it saves (Plummer spheres, 1 thread,
+    # N = 1200 / 2500: 3.6 / 8.5 ms with 18 / 32 per group against 6.9 / 11.9 ms with the
+    # former cap of N / 256; rms errors 6.3e-4 / 7.2e-4 against 9.7e-4 / 1.2e-3)
+    gmax = max(1, min(int(TUNE["group"]), n // 64))
     gof = _target_groups(tree.start, tree.count, tree.leaves, gmax)
     wk = _walk_rows(tree.bmin, tree.bmax, tree.com, tree.centre, tree.half, epsmax,
                     1.0 / float(theta))

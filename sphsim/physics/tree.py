@@ -1457,35 +1457,49 @@ def _active_flags(goffs, gidx, active, rowof, pos, h, box, flags):
             flags[k] = (rowof[i] >= 0) & (i != j) & (r2 >= hi * hi)
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _active_extra(goffs, gidx, xoffs, xidx, active, rowof, flags):
     """Extra rows: row a = xidx's row a, then every flagged (row a needs active[b]) in b
     order (ascending particle index)."""
     m = active.shape[0]
-    cnt = np.zeros(m + 1, dtype=np.int64)
+    nf = np.zeros(m + 1, dtype=np.int64)
+    for b in prange(m):
+        c = 0
+        for k in range(goffs[b], goffs[b + 1]):
+            c += flags[k]
+        nf[b + 1] = c
     for b in range(m):
+        nf[b + 1] += nf[b]
+    pa = np.empty(nf[m], dtype=np.int64)   # the flagged pairs (row a, particle j), b order
+    for b in prange(m):
+        w = nf[b]
+        j = active[b]
         for k in range(goffs[b], goffs[b + 1]):
             if flags[k]:
-                cnt[rowof[gidx[k]] + 1] += 1
+                pa[w] = rowof[gidx[k]]
+                w += 1
+    cnt = np.zeros(m + 1, dtype=np.int64)
+    for t in range(pa.shape[0]):
+        cnt[pa[t] + 1] += 1
     eoffs = np.empty(m + 1, dtype=np.int64)
     eoffs[0] = 0
     for a in range(m):
         eoffs[a + 1] = eoffs[a] + (xoffs[a + 1] - xoffs[a]) + cnt[a + 1]
     enbr = np.empty(eoffs[m], dtype=np.int64)
     cur = np.empty(m, dtype=np.int64)
-    for a in range(m):
+    for a in prange(m):
         w = eoffs[a]
         for k in range(xoffs[a], xoffs[a + 1]):
             enbr[w] = xidx[k]
             w += 1
         cur[a] = w
-    for b in range(m):
-        j = active[b]
-        for k in range(goffs[b], goffs[b + 1]):
-            if flags[k]:
-                a = rowof[gidx[k]]
-                enbr[cur[a]] = j
-                cur[a] += 1
+    b = 0
+    for t in range(pa.shape[0]):   # stable: ascending j within each row
+        while nf[b + 1] <= t:
+            b += 1
+        a = pa[t]
+        enbr[cur[a]] = active[b]
+        cur[a] += 1
     return eoffs, enbr
 
 
