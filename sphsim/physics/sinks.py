@@ -543,7 +543,7 @@ class SinkModel:
             if cand.size:
                 order = np.lexsort((gas.ids[cand], gas.pot[cand]))
                 cand = np.ascontiguousarray(cand[order])
-                off, nb = self._groups(gas, cand, b)
+                off, nb = self._groups(gas, cand, b, getattr(forces, "tree", None))
                 uth = (np.ascontiguousarray(getattr(forces, 'support_thermal_specific', forces.thermal_specific)(gas),
                                             dtype=np.float64)
                        if self.check_bound else np.zeros(gas.n))
@@ -591,9 +591,13 @@ class SinkModel:
             return True
         return sinks.n > 0 and _inside_any(gas.pos, sinks.pos, sinks.racc, self._box(box))
 
-    def _groups(self, gas, cand, b):
-        """CSR neighbour lists (|x_j - x_c| < racc, c included) of the candidates."""
+    def _groups(self, gas, cand, b, tree=None):
+        """CSR neighbour lists (|x_j - x_c| < racc, c included) of the candidates; ``tree``
+        (the force engine's last one) is used when it was built on these positions."""
         from .tree import build_tree, neighbours_gather
+        if (tree is not None and tree.n == gas.n and gas.n
+                and np.array_equal(tree.spos, gas.pos[tree.order])):
+            return neighbours_gather(tree, gas.pos, gas.pos[cand], np.full(cand.size, self.racc), box=b)
         if cand.size * gas.n <= 4_000_000:
             return _brute_groups(gas.pos, cand, self.racc, b)
         tree = build_tree(gas.pos, gas.mass, self.ndim)
