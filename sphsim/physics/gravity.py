@@ -14,7 +14,7 @@ mutual potential is skipped.
 
 Tree walk (Barnes & Hut 1986, with group walks as in Barnes 1990): targets are taken in
 groups of Morton-consecutive leaves holding <= ``TUNE['group']`` = 32 particles in total
-(<= N / 256 for small N; single leaves below N = 512);
+(<= N / 64 for small N; single leaves below N = 128);
 one interaction list is built per group and evaluated for all its particles (targets in
 the SIMD-friendly inner loops). A node is accepted as a multipole if
 
