@@ -35,6 +35,23 @@ def pack_potential(ext: dict, names) -> np.ndarray:
     return np.array([float(ext[_POT_KEYS[n]]) for n in names], dtype=np.float64)
 
 
+def remap_rows(candidates, keep, n_old):
+    """``(query, offsets, idx)`` gather rows over ``n_old`` particles -> the same rows over
+    the survivors ``keep`` (ascending old indices): rows of removed queries and entries of
+    removed particles dropped, the rest renumbered, order kept."""
+    q, offs, idx = candidates
+    new = np.full(n_old, -1, dtype=np.int64)
+    new[keep] = np.arange(keep.shape[0], dtype=np.int64)
+    keepq = new[q] >= 0
+    row = np.repeat(np.arange(q.shape[0], dtype=np.int64), np.diff(offs))
+    ni = new[idx]
+    ok = keepq[row] & (ni >= 0)
+    cnt = np.bincount(row[ok], minlength=q.shape[0])[keepq]
+    offs2 = np.zeros(cnt.shape[0] + 1, dtype=np.int64)
+    np.cumsum(cnt, out=offs2[1:])
+    return new[q[keepq]], offs2, np.ascontiguousarray(ni[ok])
+
+
 class ForceCalculator:
     def __init__(self, cfg: dict, G: float, box: np.ndarray):
         ph = cfg["physics"]
@@ -248,6 +265,7 @@ class ForceCalculator:
         if self.ndim == 2:
             acc[:, 2] = 0.0
         self.tree = tree
+        self._stale = None
         gas.acc = acc
         gas.pot = pot
 
@@ -266,16 +284,32 @@ class ForceCalculator:
     def drop_particles(self, keep, n_old: int, gas: ParticleState) -> None:
         """Keep per-particle state in step with ``gas`` after particles were removed between
         force evaluations (sink accretion at a substep): ``keep`` holds the survivors' indices
-        among the ``n_old`` particles before; the tree is rebuilt over ``gas``."""
-        self.candidates = None
+        among the ``n_old`` particles before.  The density solver's gather rows are carried
+        over (the removed particles taken out, the rest renumbered: the rows a re-gather at
+        these unchanged positions and h would give), so the limiter needs no tree walk; the
+        tree itself is rebuilt only if something asks for it before the next evaluation
+        (``current_tree``)."""
+        c = self.candidates
+        self.candidates = None if c is None else remap_rows(c, keep, n_old)
         for name in ("pot_ext",):
             a = getattr(self, name, None)
             if isinstance(a, np.ndarray) and a.shape[0] == n_old:
                 setattr(self, name, np.ascontiguousarray(a[keep]))
         if self.tree is not None:
+            self.tree = None
+            self._stale = gas
+
+    _stale = None
+    tree = None
+
+    def current_tree(self, gas: ParticleState):
+        """The tree of the last evaluation, or (after ``drop_particles``) one built on ``gas``."""
+        if self.tree is None and self._stale is gas and gas.n:
             from sphsim.physics import tree as T
-            self.tree = (T.build_tree(gas.pos, gas.mass, self.ndim, leaf_size=int(self.gcfg["leaf_size"]),
-                                      hsml=gas.h if self.hydro else None) if gas.n else None)
+            self.tree = T.build_tree(gas.pos, gas.mass, self.ndim, leaf_size=int(self.gcfg["leaf_size"]),
+                                     hsml=gas.h if self.hydro else None)
+        self._stale = None
+        return self.tree
 
     def _balsara_prev(self, gas):
         """Stored (div v, |curl v|) of every particle from its last force evaluation, for the

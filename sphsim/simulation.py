@@ -26,6 +26,7 @@ from sphsim.forces import ForceCalculator
 from sphsim.io import checkpoint as ckpt
 from sphsim.io.diagnostics import DiagnosticsWriter, conserved
 from sphsim.io.snapshot import SnapshotError, write_snapshot
+from sphsim.physics.parallel import SMALL_SUBSTEP, one_thread
 from sphsim.state import ParticleState, SinkState
 from sphsim.units import make_units
 
@@ -391,80 +392,84 @@ class Simulation:
             tend = tbeg + length
             nxt = int(min(int(tend.min()), tick + sink_len))
             dt_sub = (nxt - tick) * tau
-            if self.sinks.n:
-                integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt_sub, nd)
-            t1 = _time.perf_counter()
-            integrate.drift(g.pos, g.vel, dt_sub, nd)
-            if self.sinks.n:
-                integrate.drift(self.sinks.pos, self.sinks.vel, dt_sub, nd)
-            if np.any(self.box > 0):
-                integrate.wrap_periodic(g.pos, self.box)
             active = tend == nxt
-            # predicted v, u at the force time: stored values are half-kicked (mid-step) ones
-            since_mid = ((nxt - tbeg) - 0.5 * length) * tau
-            vpred = g.vel + since_mid[:, None] * g.acc
-            upred = np.maximum(g.u + since_mid * g.dudt, 0.0) if hyd_u else g.u
-            self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
-            self.compute_forces(vel=vpred, u=upred, active=None if active.all() else active,
-                                since=(nxt - tbeg) * tau if ic["predict"] else None)
-            t1 = _time.perf_counter()
-            half = 0.5 * length * tau
-            integrate.kick_active(g.vel, g.acc, half, active, nd)
-            if hyd_u:
-                g.u[active] += half[active] * g.dudt[active]
-            if self.sinks.n:
-                integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt_sub, nd)
-            if self.hydro and self.tdep_alpha:
-                from sphsim.physics import hydro
-                v = self.cfg["physics"]["viscosity"]
-                a_new = hydro.alpha_update(g.alpha, g.divv, g.h, g.cs, 2 * half, v["alpha_min"], v["alpha_max"])
-                g.alpha[active] = a_new[active]
-            tbeg[active] = nxt
-            nact = int(active.sum())
-            upd += nact
-            nsub += 1
-            if self.log_stdout and not self.progress and _time.perf_counter() - getattr(self, "_last_status", 0.0) > 10.0:
-                # long blocks (deep hierarchies): a status line inside the block too
-                self._last_status = _time.perf_counter()
-                self.log(f"    t={self.t + nxt * tau:.4g} in block {self.t:.4g}+{block_dt:.3g}: tick {nxt}/{nt}, substep {nsub}, "
-                         f"{nact} active, N={self.gas.n}, sinks={self.sinks.n} (wall {self.wall():.0f} s)")
-            if nxt < nt:
-                if self.sink_model is not None:
-                    keep = self._sinks_at_substep(active, tbeg, length, tau, nxt, hyd_u)
-                    if keep is not None:
-                        g = self.gas
-                        rung, length, tbeg, active = rung[keep], length[keep], tbeg[keep], active[keep]
-                idx = np.flatnonzero(active)
-                soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-                dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
-                                               self.forces.gravity)
-                rnew = integrate.rungs_for(dts[idx], block_dt, R, int(ic["min_rung"]))
-                # a longer step must start on a multiple of its own length
-                for _ in range(R + 1):
-                    bad = (rnew < rung[idx]) & (nxt % np.left_shift(np.int64(1), R - rnew) != 0)
-                    if not bad.any():
-                        break
-                    rnew[bad] += 1
-                rung[idx] = rnew
-                lists = self._neighbour_lists(idx)
-                rung = self._limit(rung, idx, lists)
-                length[idx] = np.left_shift(np.int64(1), (R - rung[idx]))
-                bound += _bound_sum(length[idx] * tau, dts[idx])
-                if ic["wakeup"] and lists is not None:
-                    self.woken += integrate.wake_up(rung, length, tbeg, idx, active, lists, nxt, R, tau,
-                                                    g.vel, g.acc, g.u if hyd_u else None, g.dudt, nd)
-                op = np.zeros(g.n)
-                op[idx] = 0.5 * length[idx] * tau
-                integrate.kick_active(g.vel, g.acc, op, active, nd)
-                if hyd_u:
-                    g.u[idx] += op[idx] * g.dudt[idx]
+            # a substep with few active particles runs on one thread: waking the pool's
+            # worker for each of its ~40 parallel regions costs more than it saves
+            # (physics.parallel.SMALL_SUBSTEP; results do not depend on the thread count)
+            with one_thread(int(np.count_nonzero(active)) < SMALL_SUBSTEP):
                 if self.sinks.n:
-                    ssteps = integrate.sink_timesteps(self.sinks, ic["eta_accel"])
-                    sink_len = int(1 << (R - int(integrate.rungs_for(np.array([ssteps.min()]), block_dt, R)[0])))
-                    while sink_len > 1 and nxt % sink_len:
-                        sink_len //= 2
-            self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
-            tick = nxt
+                    integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt_sub, nd)
+                t1 = _time.perf_counter()
+                integrate.drift(g.pos, g.vel, dt_sub, nd)
+                if self.sinks.n:
+                    integrate.drift(self.sinks.pos, self.sinks.vel, dt_sub, nd)
+                if np.any(self.box > 0):
+                    integrate.wrap_periodic(g.pos, self.box)
+                # predicted v, u at the force time: stored values are half-kicked (mid-step) ones
+                since_mid = ((nxt - tbeg) - 0.5 * length) * tau
+                vpred = g.vel + since_mid[:, None] * g.acc
+                upred = np.maximum(g.u + since_mid * g.dudt, 0.0) if hyd_u else g.u
+                self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
+                self.compute_forces(vel=vpred, u=upred, active=None if active.all() else active,
+                                    since=(nxt - tbeg) * tau if ic["predict"] else None)
+                t1 = _time.perf_counter()
+                half = 0.5 * length * tau
+                integrate.kick_active(g.vel, g.acc, half, active, nd)
+                if hyd_u:
+                    g.u[active] += half[active] * g.dudt[active]
+                if self.sinks.n:
+                    integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt_sub, nd)
+                if self.hydro and self.tdep_alpha:
+                    from sphsim.physics import hydro
+                    v = self.cfg["physics"]["viscosity"]
+                    a_new = hydro.alpha_update(g.alpha, g.divv, g.h, g.cs, 2 * half, v["alpha_min"], v["alpha_max"])
+                    g.alpha[active] = a_new[active]
+                tbeg[active] = nxt
+                nact = int(active.sum())
+                upd += nact
+                nsub += 1
+                if self.log_stdout and not self.progress and _time.perf_counter() - getattr(self, "_last_status", 0.0) > 10.0:
+                    # long blocks (deep hierarchies): a status line inside the block too
+                    self._last_status = _time.perf_counter()
+                    self.log(f"    t={self.t + nxt * tau:.4g} in block {self.t:.4g}+{block_dt:.3g}: tick {nxt}/{nt}, substep {nsub}, "
+                             f"{nact} active, N={self.gas.n}, sinks={self.sinks.n} (wall {self.wall():.0f} s)")
+                if nxt < nt:
+                    if self.sink_model is not None:
+                        keep = self._sinks_at_substep(active, tbeg, length, tau, nxt, hyd_u)
+                        if keep is not None:
+                            g = self.gas
+                            rung, length, tbeg, active = rung[keep], length[keep], tbeg[keep], active[keep]
+                    idx = np.flatnonzero(active)
+                    soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
+                    dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
+                                                   self.forces.gravity)
+                    rnew = integrate.rungs_for(dts[idx], block_dt, R, int(ic["min_rung"]))
+                    # a longer step must start on a multiple of its own length
+                    for _ in range(R + 1):
+                        bad = (rnew < rung[idx]) & (nxt % np.left_shift(np.int64(1), R - rnew) != 0)
+                        if not bad.any():
+                            break
+                        rnew[bad] += 1
+                    rung[idx] = rnew
+                    lists = self._neighbour_lists(idx)
+                    rung = self._limit(rung, idx, lists)
+                    length[idx] = np.left_shift(np.int64(1), (R - rung[idx]))
+                    bound += _bound_sum(length[idx] * tau, dts[idx])
+                    if ic["wakeup"] and lists is not None:
+                        self.woken += integrate.wake_up(rung, length, tbeg, idx, active, lists, nxt, R, tau,
+                                                        g.vel, g.acc, g.u if hyd_u else None, g.dudt, nd)
+                    op = np.zeros(g.n)
+                    op[idx] = 0.5 * length[idx] * tau
+                    integrate.kick_active(g.vel, g.acc, op, active, nd)
+                    if hyd_u:
+                        g.u[idx] += op[idx] * g.dudt[idx]
+                    if self.sinks.n:
+                        ssteps = integrate.sink_timesteps(self.sinks, ic["eta_accel"])
+                        sink_len = int(1 << (R - int(integrate.rungs_for(np.array([ssteps.min()]), block_dt, R)[0])))
+                        while sink_len > 1 and nxt % sink_len:
+                            sink_len //= 2
+                self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
+                tick = nxt
         self.t += block_dt
         self.step += 1
         self.dt_last = block_dt
@@ -551,7 +556,7 @@ class Simulation:
         if c is not None and c[0].shape[0] == query.shape[0] and np.array_equal(c[0], query):
             # the density solver's gather rows of these particles, at the same positions and h
             return c[1], c[2]
-        tree = getattr(self.forces, "tree", None)
+        tree = self.forces.current_tree(self.gas)
         if tree is None:
             return None
         return T.neighbours_gather(tree, self.gas.pos, self.gas.pos[query], self.gas.h[query], self.box)

@@ -199,3 +199,34 @@ def test_predicted_neighbours_make_individual_steps_second_order(tmp_path, cli):
     assert err["pred_half"] < err["pred"] / 3.5           # second order: 4x
     assert err["stale"] > 2 * err["pred"]
     assert err["stale_half"] > err["stale"] / 3.0          # about first order without it
+
+
+def test_gather_rows_carried_over_accretion_equal_a_regather():
+    """After particles are removed at a substep (sink accretion), the density solver's gather
+    rows of the surviving active particles, with the removed ones taken out and renumbered
+    (forces.remap_rows), are row for row the lists a fresh tree's gather gives."""
+    from sphsim.forces import remap_rows
+    from sphsim.physics import density as D
+    from sphsim.physics import tree as T
+    rng = np.random.default_rng(3)
+    n = 1500
+    pos = rng.normal(size=(n, 3)) * np.array([1.0, 0.7, 0.4])
+    mass = np.full(n, 1.0 / n)
+    h0 = np.full(n, 0.3)
+    tree = T.build_tree(pos, mass, 3, 16, hsml=h0)
+    act = rng.random(n) < 0.4
+    h, rho, om, _ = D.compute_density(tree, pos, mass, h0, 3, 0, 50.0, None)
+    rows = []
+    h2, _, _, _ = D.compute_density(tree, pos, mass, h, 3, 0, 50.0, None, active=act, rho=rho,
+                                    omega=om, lists_out=rows)
+    q = np.flatnonzero(act)
+    keep = np.flatnonzero(rng.random(n) > 0.1)          # 10% accreted, active ones included
+    q2, offs2, idx2 = remap_rows((q, rows[0][0], rows[0][1]), keep, n)
+    assert np.array_equal(q2, np.flatnonzero(act[keep]))
+    pk = np.ascontiguousarray(pos[keep])
+    t2 = T.build_tree(pk, mass[keep], 3, 16, hsml=h2[keep])
+    ro, ri = T.neighbours_gather(t2, pk, pk[q2], h2[keep][q2])
+    assert np.array_equal(np.diff(ro), np.diff(offs2))
+    for a in range(q2.shape[0]):
+        assert np.array_equal(np.sort(idx2[offs2[a]:offs2[a + 1]]), np.sort(ri[ro[a]:ro[a + 1]]))
+    assert idx2.shape[0] < rows[0][1].shape[0]           # something was removed

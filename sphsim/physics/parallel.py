@@ -30,3 +30,12 @@ class one_thread:
         if self.on:
             set_num_threads(self.k)
         return False
+
+
+
+SMALL_SUBSTEP = 500
+"""Individual time steps: a substep with fewer active particles than this runs on one
+thread.  Half the protostar run's substeps have fewer than 300 active particles (a third
+fewer than 50), and each of a substep's ~40 parallel regions wakes the pool's worker:
+20-250 us per region on the 2-vCPU test host, 2-11 ms per substep, more than the second
+thread saves below a few hundred active particles (docs/performance.md)."""
