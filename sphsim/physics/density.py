@@ -316,7 +316,7 @@ def _dens_group(gs, ge, qpos, qr, qrow, act, mass, spos, smass, sh, nh, order, n
                 dz = pz[c] - q2
                 r2t[c] = dx * dx + dy * dy + dz * dz
         ri2 = ri * ri
-        m = 0
+        m = np.int64(0)   # not the literal 0, which would compile _ksum_r twice
         ns = 0
         if want_sym:   # and the candidates whose own h_j reaches the query (inactive j)
             for c in range(nc):

@@ -800,7 +800,7 @@ def _tree_chunk(c, nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, sta
     fl = np.empty(16 * ((cap + 7) // 8 * 8), dtype=np.uint8)
     for k in range(k0, k1):
         g = gsel[k]
-        nt = 0
+        nt = np.int64(0)   # not the literal 0: that types the calls below twice
         g0 = np.inf
         g1 = np.inf
         g2 = np.inf
@@ -893,7 +893,9 @@ def _tree_self(gof, gsel, spos, smass, seps, active_s, start, count, nxt, leaf, 
     size of 1, under which an array expression here (np.zeros) would become a parfor
     scheduled one element at a time (measured: 1.6 ms of overhead at N = 1649)."""
     for c in prange(nchunk):
-        _tree_chunk(c, nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, start, count,
+        # np.int64(c): the parfor body types c as uint64, which would compile _tree_chunk
+        # and everything it calls a second time (32.6 -> 18 s of cold compile)
+        _tree_chunk(np.int64(c), nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, start, count,
                     nxt, leaf, wk, mass, com, quad, multipole, G, pp_max, f32)
 
 

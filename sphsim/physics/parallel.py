@@ -9,6 +9,8 @@ never depend on the thread count (no reductions across threads), so this changes
 """
 from __future__ import annotations
 
+import threading
+
 from numba import get_num_threads, set_num_threads
 
 SMALL_ELEMENTWISE = 16384
@@ -16,21 +18,28 @@ SMALL_ELEMENTWISE = 16384
 
 
 class one_thread:
-    """Context: Numba's parallel kernels run on the calling thread only (thread-local)."""
+    """Context: Numba's parallel kernels run on the calling thread only (thread-local).
+    Nested uses inside an active one cost nothing (no Numba call: ``set_num_threads`` and
+    ``get_num_threads`` take ~5-10 us each, and a one-thread substep enters ~25 of these)."""
 
     def __init__(self, on: bool):
         self.on = on
 
     def __enter__(self):
-        if self.on:
+        self.set = self.on and not getattr(_serial, "on", False)
+        if self.set:
             self.k = get_num_threads()
             set_num_threads(1)
+            _serial.on = True
 
     def __exit__(self, *exc):
-        if self.on:
+        if self.set:
+            _serial.on = False
             set_num_threads(self.k)
         return False
 
+
+_serial = threading.local()
 
 
 SMALL_SUBSTEP = 500
