@@ -115,9 +115,10 @@ def test_tree_at_points_and_active():
     act[::7] = True
     few = np.zeros(5000, bool)
     few[[3, 700, 701, 2500, 4999]] = True
-    old = G.TUNE["float32"]
+    old = G.TUNE["float32"], G.TUNE["tight"]
     try:
-        for f32 in (False, True):
+        G.TUNE["tight"] = False   # groups of all particles: the interaction lists do not
+        for f32 in (False, True):  # depend on the active set
             G.TUNE["float32"] = f32
             a1, p1 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=act)
             a2, p2 = gravity_tree(tree, pos, m, EPS, 1.0, 0.7)
@@ -135,6 +136,41 @@ def test_tree_at_points_and_active():
                     d = np.linalg.norm(a[sel] - a2[sel], axis=1) / np.linalg.norm(a2[sel], axis=1)
                     assert d.max() < 1e-4 and np.sqrt(np.mean(d ** 2)) < 1e-5
                     assert np.max(np.abs(p[sel] / p2[sel] - 1)) < 1e-5
+    finally:
+        G.TUNE["float32"], G.TUNE["tight"] = old
+
+
+@pytest.mark.parametrize("f32", [False, True])
+def test_active_targets_in_groups_of_active_particles(f32):
+    """The default for an active subset: groups of <= 32 *active* particles with the box of
+    those alone, so a sparse active set shares walks as a full one does. Against direct
+    summation every subset is at least as accurate as the full evaluation on the same
+    particles (within 10%), random ones meet the bar rms 1e-3 / p99 6e-3 (theta 0.7), and
+    an all-active mask gives bitwise the full evaluation."""
+    from sphsim.physics import gravity as G
+    pos, m = _set("plummer", 5000)
+    tree = build_tree(pos, m, 3)
+    rng = np.random.default_rng(5)
+    r = np.linalg.norm(pos, axis=1)
+    old = G.TUNE["float32"]
+    try:
+        G.TUNE["float32"] = f32
+        assert G.TUNE["tight"]
+        full = gravity_tree(tree, pos, m, EPS, 1.0, 0.7)
+        allm = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=np.ones(5000, bool))
+        assert np.array_equal(full[0], allm[0]) and np.array_equal(full[1], allm[1])
+        for sel in (rng.random(5000) < 0.02, rng.random(5000) < 0.3, r < np.median(r) / 3,
+                    np.isin(np.arange(5000), [0, 4999])):
+            a, p = gravity_tree(tree, pos, m, EPS, 1.0, 0.7, active=sel)
+            assert np.all(a[~sel] == 0) and np.all(p[~sel] == 0)
+            ad, pd = gravity_direct(pos, m, EPS, 1.0, active=sel)
+            e = np.linalg.norm(a[sel] - ad[sel], axis=1) / np.linalg.norm(ad[sel], axis=1)
+            ef = np.linalg.norm(full[0][sel] - ad[sel], axis=1) / np.linalg.norm(ad[sel], axis=1)
+            rms, rmsf = np.sqrt(np.mean(e ** 2)), np.sqrt(np.mean(ef ** 2))
+            assert rms <= 1.1 * rmsf and np.percentile(e, 99) <= 1.1 * np.percentile(ef, 99), (sel.sum(), rms, rmsf)
+            assert rms < 2e-3 and np.max(np.abs(p[sel] / pd[sel] - 1)) < 1e-3
+            if sel.sum() > 50 and r[sel].max() > np.median(r):   # random subsets
+                assert rms < 1e-3 and np.percentile(e, 99) < 6e-3
     finally:
         G.TUNE["float32"] = old
 

@@ -16,7 +16,8 @@ Tree walk (Barnes & Hut 1986, with group walks as in Barnes 1990): targets are t
 groups of Morton-consecutive leaves holding <= ``TUNE['group']`` = 32 particles in total
 (<= N / 64 for small N; single leaves below N = 128);
 one interaction list is built per group and evaluated for all its particles (targets in
-the SIMD-friendly inner loops). A node is accepted as a multipole if
+the SIMD-friendly inner loops). For an active subset (individual time steps) a group
+holds <= 32 active particles and its box is theirs alone (``TUNE['tight']``). A node is accepted as a multipole if
 
     d > s l / theta + delta        and the node's box and the target group's box are
                                    further apart than 2.8 max(eps_group, eps_node)
@@ -77,7 +78,7 @@ THETA_WARN = 1.0
 # target group size (particles per shared walk), the largest opened node summed directly
 # instead of descended (measured at N = 1e5, docs/performance.md), and float32 sums of the
 # Newtonian interactions in groups with >= 8 active targets (``_interact_g32``; False: float64)
-TUNE = {"group": 32, "pp_max": 8, "float32": True}
+TUNE = {"group": 32, "pp_max": 8, "float32": True, "tight": True}
 # cell size used in the opening test = OPEN_SCALE x geometric side; theta = 0.7 meets
 # rms <= 1e-3, p99 <= 6e-3 with quadrupoles (docs/accuracy.md). Group walks: 1 (the group
 # box makes the test conservative); single-point walks (gravity_tree_at): 2/sqrt(3)
@@ -768,13 +769,13 @@ def _interact_g32(tx, ty, tz, te, tid, nt, cells, nc, leafs, nl, spos, smass, se
 
 @njit(cache=True)
 def _tree_chunk(c, nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, start, count,
-                nxt, leaf, wk, mass, com, quad, multipole, G, pp_max, f32):
+                nxt, leaf, wk, mass, com, quad, multipole, G, pp_max, f32, tight):
     """Target groups gsel[k] for the k of chunk c: a contiguous run of the groups with
     active targets, in Morton order, so consecutive walks share most of their node data
     in cache (interleaved chunks, c, c + nchunk, ..., measured ~25% slower at N = 1e5: the
     cells' multipoles came from L3). Own buffers; writes only its particles' slots.
     A group is a run of Morton-consecutive particles gof[g]:gof[g+1]; its box is the tight
-    box of all its particles."""
+    box of all its particles, or with ``tight`` of its active ones."""
     m = gsel.shape[0]
     k0 = c * m // nchunk
     k1 = (c + 1) * m // nchunk
@@ -810,7 +811,9 @@ def _tree_chunk(c, nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, sta
         geps = 0.0
         for i in range(gof[g], gof[g + 1]):
             # group box and eps over all its particles (so the interaction list does not
-            # depend on which others are active)
+            # depend on which others are active), or with ``tight`` its active ones
+            if tight and not active_s[i]:
+                continue
             x = spos[i, 0]
             y = spos[i, 1]
             z = spos[i, 2]
@@ -884,9 +887,33 @@ def _target_groups(start, count, leaves, gmax):
     return gof[: ng + 1].copy()
 
 
+@njit(cache=True)
+def _target_groups_active(start, count, leaves, act_s, gmax):
+    """Runs of consecutive leaves holding <= gmax *active* particles in total (inactive
+    ones ride along); returns particle offsets (ngroups + 1)."""
+    nl = leaves.shape[0]
+    gof = np.empty(nl + 1, dtype=np.int64)
+    ng = 0
+    gof[0] = 0
+    cur = 0
+    for k in range(nl):
+        s = start[leaves[k]]
+        c = 0
+        for i in range(s, s + count[leaves[k]]):
+            c += act_s[i]
+        if cur > 0 and cur + c > gmax:
+            ng += 1
+            gof[ng] = s
+            cur = 0
+        cur += c
+    ng += 1
+    gof[ng] = start[leaves[nl - 1]] + count[leaves[nl - 1]]
+    return gof[: ng + 1].copy()
+
+
 @njit(cache=True, parallel=True)
 def _tree_self(gof, gsel, spos, smass, seps, active_s, start, count, nxt, leaf, wk, mass,
-               com, quad, multipole, G, nchunk, pp_max, f32, acc, pot):
+               com, quad, multipole, G, nchunk, pp_max, f32, tight, acc, pot):
     """The groups gsel in nchunk contiguous chunks (a group's result does not depend on its
     chunk).
     acc, pot: zeroed outputs, allocated by the caller: this runs with a parallel chunk
@@ -896,7 +923,7 @@ def _tree_self(gof, gsel, spos, smass, seps, active_s, start, count, nxt, leaf, 
         # np.int64(c): the parfor body types c as uint64, which would compile _tree_chunk
         # and everything it calls a second time (32.6 -> 18 s of cold compile)
         _tree_chunk(np.int64(c), nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, start, count,
-                    nxt, leaf, wk, mass, com, quad, multipole, G, pp_max, f32)
+                    nxt, leaf, wk, mass, com, quad, multipole, G, pp_max, f32, tight)
 
 
 @njit(cache=True, parallel=True)
@@ -1011,13 +1038,6 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     e = _check_eps(eps, n)
     seps = _gather(e, tree.order)
     epsmax = node_max(tree, seps)
-    if active is None:
-        act_s = np.ones(n, dtype=np.bool_)
-    else:
-        a = np.asarray(active, dtype=np.bool_)
-        if a.shape != (n,):
-            raise ValueError(f"active must be a boolean mask of length {n}")
-        act_s = _gather(a, tree.order)
     theta = float(theta) / (OPEN_SCALE if tree.ndim == 3 else OPEN_SCALE_2D)
     # groups of up to 32 particles, at most N / 64: a bigger group at small N opens more
     # nodes (smaller errors, and the errors depend less on theta), but the float32 pair pass
@@ -1025,7 +1045,22 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     # N = 1200 / 2500: 3.6 / 8.5 ms with 18 / 32 per group against 6.9 / 11.9 ms with the
     # former cap of N / 256; rms errors 6.3e-4 / 7.2e-4 against 9.7e-4 / 1.2e-3)
     gmax = max(1, min(int(TUNE["group"]), n // 64))
-    gof = _target_groups(tree.start, tree.count, tree.leaves, gmax)
+    if active is None:
+        act_s = np.ones(n, dtype=np.bool_)
+    else:
+        a = np.asarray(active, dtype=np.bool_)
+        if a.shape != (n,):
+            raise ValueError(f"active must be a boolean mask of length {n}")
+        act_s = _gather(a, tree.order)
+    # an active subset (individual time steps): groups of <= gmax active particles with the
+    # box of those alone (TUNE['tight']), so a sparse subset shares walks as a full set
+    # does; protostar state, one thread: 46% active 9.5 -> 8.2 ms, 5% 4.3 -> 1.8 ms, with
+    # smaller errors (tighter boxes). Otherwise a target's list does not depend on the set.
+    tight = active is not None and bool(TUNE["tight"])
+    if tight:
+        gof = _target_groups_active(tree.start, tree.count, tree.leaves, act_s, gmax)
+    else:
+        gof = _target_groups(tree.start, tree.count, tree.leaves, gmax)
     wk = _walk_rows(tree.bmin, tree.bmax, tree.com, tree.centre, tree.half, epsmax,
                     1.0 / float(theta))
     acc_s = np.zeros((n, 3))
@@ -1043,7 +1078,7 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     try:
         _tree_self(gof, gsel, tree.spos, tree.smass, seps, act_s, tree.start, tree.count, tree.next,
                    tree.leaf, wk, tree.mass, tree.com, tree.quad, int(multipole), float(G),
-                   nchunk, int(TUNE["pp_max"]), bool(TUNE["float32"]), acc_s, pot_s)
+                   nchunk, int(TUNE["pp_max"]), bool(TUNE["float32"]), tight, acc_s, pot_s)
     finally:
         numba.set_parallel_chunksize(old)
     return _scatter_back(acc_s, pot_s, tree.order)
