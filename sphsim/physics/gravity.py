@@ -867,40 +867,23 @@ def _tree_chunk(c, nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, sta
 
 
 @njit(cache=True)
-def _target_groups(start, count, leaves, gmax):
+def _target_groups(start, count, leaves, gmax, act_s):
     """Runs of consecutive leaves holding <= gmax particles in total (a bigger leaf is a
-    group of its own); returns particle offsets (ngroups + 1)."""
+    group of its own), or, with a non-empty ``act_s`` (per tree slot), <= gmax *active*
+    particles (inactive ones ride along); returns particle offsets (ngroups + 1)."""
     nl = leaves.shape[0]
     gof = np.empty(nl + 1, dtype=np.int64)
     ng = 0
     gof[0] = 0
     cur = 0
-    for k in range(nl):
-        c = count[leaves[k]]
-        if cur > 0 and cur + c > gmax:
-            ng += 1
-            gof[ng] = start[leaves[k]]
-            cur = 0
-        cur += c
-    ng += 1
-    gof[ng] = start[leaves[nl - 1]] + count[leaves[nl - 1]]
-    return gof[: ng + 1].copy()
-
-
-@njit(cache=True)
-def _target_groups_active(start, count, leaves, act_s, gmax):
-    """Runs of consecutive leaves holding <= gmax *active* particles in total (inactive
-    ones ride along); returns particle offsets (ngroups + 1)."""
-    nl = leaves.shape[0]
-    gof = np.empty(nl + 1, dtype=np.int64)
-    ng = 0
-    gof[0] = 0
-    cur = 0
+    weigh = act_s.shape[0] > 0
     for k in range(nl):
         s = start[leaves[k]]
-        c = 0
-        for i in range(s, s + count[leaves[k]]):
-            c += act_s[i]
+        c = count[leaves[k]]
+        if weigh:
+            c = 0
+            for i in range(s, s + count[leaves[k]]):
+                c += act_s[i]
         if cur > 0 and cur + c > gmax:
             ng += 1
             gof[ng] = s
@@ -1024,6 +1007,13 @@ def _check_pos_mass(pos, mass):
     return pos, mass
 
 
+def _active_mask(active, n):
+    a = np.asarray(active, dtype=np.bool_)
+    if a.shape != (n,):
+        raise ValueError(f"active must be a boolean mask of length {n}")
+    return a
+
+
 def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: int = 2,
                  active=None):
     """Tree self-gravity ``(acc (N, 3), pot (N,))`` of the particles the tree was built on.
@@ -1045,22 +1035,15 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     # N = 1200 / 2500: 3.6 / 8.5 ms with 18 / 32 per group against 6.9 / 11.9 ms with the
     # former cap of N / 256; rms errors 6.3e-4 / 7.2e-4 against 9.7e-4 / 1.2e-3)
     gmax = max(1, min(int(TUNE["group"]), n // 64))
-    if active is None:
-        act_s = np.ones(n, dtype=np.bool_)
-    else:
-        a = np.asarray(active, dtype=np.bool_)
-        if a.shape != (n,):
-            raise ValueError(f"active must be a boolean mask of length {n}")
-        act_s = _gather(a, tree.order)
+    act_s = (np.ones(n, dtype=np.bool_) if active is None
+             else _gather(_active_mask(active, n), tree.order))
     # an active subset (individual time steps): groups of <= gmax active particles with the
     # box of those alone (TUNE['tight']), so a sparse subset shares walks as a full set
     # does; protostar state, one thread: 46% active 9.5 -> 8.2 ms, 5% 4.3 -> 1.8 ms, with
     # smaller errors (tighter boxes). Otherwise a target's list does not depend on the set.
     tight = active is not None and bool(TUNE["tight"])
-    if tight:
-        gof = _target_groups_active(tree.start, tree.count, tree.leaves, act_s, gmax)
-    else:
-        gof = _target_groups(tree.start, tree.count, tree.leaves, gmax)
+    gof = _target_groups(tree.start, tree.count, tree.leaves, gmax,
+                         act_s if tight else np.zeros(0, dtype=np.bool_))
     wk = _walk_rows(tree.bmin, tree.bmax, tree.com, tree.centre, tree.half, epsmax,
                     1.0 / float(theta))
     acc_s = np.zeros((n, 3))
@@ -1115,13 +1098,8 @@ def gravity_direct(pos, mass, eps, G: float, active=None):
     pos, mass = _check_pos_mass(pos, mass)
     n = pos.shape[0]
     e = _check_eps(eps, n)
-    if active is None:
-        idx = np.arange(n, dtype=np.int64)
-    else:
-        a = np.asarray(active, dtype=np.bool_)
-        if a.shape != (n,):
-            raise ValueError(f"active must be a boolean mask of length {n}")
-        idx = np.flatnonzero(a).astype(np.int64)
+    idx = (np.arange(n, dtype=np.int64) if active is None
+           else np.flatnonzero(_active_mask(active, n)).astype(np.int64))
     acc_t, pot_t = _direct(pos, mass, e, pos[idx], e[idx], idx, float(G))
     acc = np.zeros((n, 3))
     pot = np.zeros(n)
