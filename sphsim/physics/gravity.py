@@ -17,7 +17,8 @@ groups of Morton-consecutive leaves holding <= ``TUNE['group']`` = 32 particles 
 (<= N / 64 for small N; single leaves below N = 128);
 one interaction list is built per group and evaluated for all its particles (targets in
 the SIMD-friendly inner loops). For an active subset (individual time steps) a group
-holds <= 32 active particles and its box is theirs alone (``TUNE['tight']``). A node is accepted as a multipole if
+holds <= 32 active particles and its box is theirs alone (``TUNE['tight']``). A node is
+accepted as a multipole if
 
     d > s l / theta + delta        and the node's box and the target group's box are
                                    further apart than 2.8 max(eps_group, eps_node)
@@ -904,7 +905,8 @@ def _tree_self(gof, gsel, spos, smass, seps, active_s, start, count, nxt, leaf, 
     scheduled one element at a time (measured: 1.6 ms of overhead at N = 1649)."""
     for c in prange(nchunk):
         # np.int64(c): the parfor body types c as uint64, which would compile _tree_chunk
-        # and everything it calls a second time (32.6 -> 18 s of cold compile)
+        # and everything it calls a second time (with the int64 counters in _tree_chunk:
+        # 32.6 -> 22.2 s of cold compile of tree gravity)
         _tree_chunk(np.int64(c), nchunk, gof, gsel, acc, pot, spos, smass, seps, active_s, start, count,
                     nxt, leaf, wk, mass, com, quad, multipole, G, pp_max, f32, tight)
 
