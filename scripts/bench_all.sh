@@ -29,5 +29,8 @@ for n in 10000 100000 1000000; do
 done
 sphsim bench step --scene protostar --n 6000 --steps 5 --json | tee -a "$out/step_protostar.jsonl"
 
+# individual vs global time steps on the protostar demo, side by side on one thread each (~8 min)
+bash scripts/pair_protostar.sh "$out/pair" 2 | tee "$out/pair_protostar.txt"
+
 # render vs sarracen
 python scripts/bench_render.py --n 100000 1000000 --repeat 3 | tee "$out/render.txt"
