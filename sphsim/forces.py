@@ -356,9 +356,16 @@ class ForceCalculator:
             a_s, p_s = Gm.gravity_direct_at(gas.pos, gas.mass, eps, sinks.pos, seps, self.G)
         sinks.acc += a_s
         sinks.pot += p_s
-        a_g, p_g = Gm.gravity_direct_at(sinks.pos, sinks.mass, seps, gas.pos, eps, self.G)
-        acc += a_g
-        pot += p_g
+        act = self._gactive
+        if act is None:
+            a_g, p_g = Gm.gravity_direct_at(sinks.pos, sinks.mass, seps, gas.pos, eps, self.G)
+            acc += a_g
+            pot += p_g
+        else:   # an active subset: only its targets (each sum is the all-target one's)
+            idx = np.flatnonzero(act)
+            a_g, p_g = Gm.gravity_direct_at(sinks.pos, sinks.mass, seps, gas.pos[idx], eps[idx], self.G)
+            acc[idx] += a_g
+            pot[idx] += p_g
         if sinks.n > 1:
             a_ss, p_ss = Gm.gravity_direct(sinks.pos, sinks.mass, seps, self.G)
             sinks.acc += a_ss

@@ -228,6 +228,14 @@ def test_robustness():
     mm[4] = np.inf
     with pytest.raises(ValueError, match="masses"):
         gravity(rng.normal(size=(100, 3)), mm, EPS, 1.0)
+    # bad softening: the engine's own float64 arrays (checked in place, not copied) and
+    # scalars / other dtypes (broadcast) both raise
+    for bad in (np.where(np.arange(100) == 7, np.nan, EPS), np.where(np.arange(100) == 7, -1.0, EPS),
+                -1.0, np.inf, np.full(100, -1, dtype=np.int64)):
+        with pytest.raises(ValueError, match="softening"):
+            gravity(rng.normal(size=(100, 3)), np.ones(100), bad, 1.0)
+        with pytest.raises(ValueError, match="softening"):
+            gravity_direct(rng.normal(size=(100, 3)), np.ones(100), bad, 1.0)
 
 
 def test_theta_warning():

@@ -219,3 +219,41 @@ def test_kill9_leaves_only_complete_files(tmp_path, cli):
     r = cli("run", cfg, "--out", out, "--quiet", "--resume", "--max-steps", "5", "--set", "time.t_end=100.0")
     assert r.returncode == 0, r.stderr
     assert not glob.glob(os.path.join(out, "checkpoints", "*.tmp"))
+
+
+def test_conserved_totals_equal_the_direct_sums():
+    """Diagnostics totals (one compiled pass, 8 partial sums) against the numpy expressions
+    (mass, E_kin, E_therm, momentum, angular momentum) on a cloud with a bulk flow and spin,
+    with sinks added; and each total changes when one particle's value does."""
+    from types import SimpleNamespace as NS
+
+    from sphsim.io.diagnostics import conserved
+    rng = np.random.default_rng(4)
+    n = 10007
+    pos = rng.normal(size=(n, 3)) + [3.0, -1.0, 0.5]
+    vel = rng.normal(size=(n, 3)) + np.cross([0.0, 0.0, 2.0], pos)
+    m = rng.uniform(0.5, 1.5, n)
+    u = rng.uniform(0.1, 2.0, n)
+    sinks = NS(n=2, mass=np.array([3.0, 1.0]), pos=rng.normal(size=(2, 3)), vel=rng.normal(size=(2, 3)),
+               spin=rng.normal(size=(2, 3)))
+    c = conserved(NS(mass=m, pos=pos, vel=vel), sinks, u, -2.5)
+    ms = sinks.mass
+    ref = dict(mass=m.sum() + ms.sum(), e_kin=0.5 * (np.sum(m * np.sum(vel ** 2, 1)) + np.sum(ms * np.sum(sinks.vel ** 2, 1))),
+               e_therm=np.sum(m * u), e_pot=-2.5)
+    ref["e_tot"] = ref["e_kin"] + ref["e_therm"] - 2.5
+    p = np.sum(m[:, None] * vel, 0) + np.sum(ms[:, None] * sinks.vel, 0)
+    L = (np.sum(m[:, None] * np.cross(pos, vel), 0) + np.sum(ms[:, None] * np.cross(sinks.pos, sinks.vel), 0)
+         + sinks.spin.sum(0))
+    for k, a in list(zip(("px", "py", "pz"), p)) + list(zip(("lx", "ly", "lz"), L)):
+        ref[k] = a
+    for k, v in ref.items():
+        assert c[k] == pytest.approx(v, rel=1e-12, abs=1e-12 * np.abs(list(ref.values())).max()), k
+    vel2 = vel.copy()
+    vel2[n // 2] += [1.0, 2.0, 3.0]
+    c2 = conserved(NS(mass=m, pos=pos, vel=vel2), None, u, 0.0)
+    c1 = conserved(NS(mass=m, pos=pos, vel=vel), None, u, 0.0)
+    assert c2["e_kin"] != c1["e_kin"] and c2["px"] != c1["px"] and c2["lz"] != c1["lz"]
+    assert c2["mass"] == c1["mass"] and c2["e_therm"] == c1["e_therm"]
+    # empty gas: zeros
+    c0 = conserved(NS(mass=np.zeros(0), pos=np.zeros((0, 3)), vel=np.zeros((0, 3))), None, np.zeros(0), 0.0)
+    assert c0["mass"] == 0.0 and c0["e_kin"] == 0.0 and c0["lx"] == 0.0

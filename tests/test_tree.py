@@ -54,6 +54,10 @@ def test_tree_structure_and_moments(ndim):
         assert np.all(t.bmin[nd] == p.min(0)) and np.all(t.bmax[nd] == p.max(0))
     if ndim == 2:
         assert np.all(t.quad[:, 4] == 0) and np.all(t.quad[:, 5] == 0)
+    # the level order the moments were combined in: nodes by depth, stable
+    lev = np.argsort(t.depth, kind="stable")
+    assert np.array_equal(t.level_nodes, lev)
+    assert np.array_equal(t.level_offsets, np.searchsorted(t.depth[lev], np.arange(t.depth.max() + 2)))
 
 
 @pytest.mark.parametrize("ndim", [2, 3])

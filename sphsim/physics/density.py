@@ -517,15 +517,19 @@ def _box3(box):
 
 def default_hmax(pos, ndim, box):
     """Twice the largest extent of the distribution, at most half the smallest period."""
+    from .tree import _bounds
     box = _box3(box)
     ext = 0.0
     cap = np.inf
+    lo = hi = None
     for k in range(ndim):
         if box[k] > 0.0:
             cap = min(cap, 0.5 * box[k])
             ext = max(ext, box[k])
         elif pos.shape[0] > 0:
-            ext = max(ext, float(np.ptp(pos[:, k])))
+            if lo is None:   # one compiled pass for all axes (= np.ptp per axis)
+                lo, hi, _ = _bounds(np.ascontiguousarray(pos, dtype=np.float64))
+            ext = max(ext, float(hi[k] - lo[k]))
     return min(2.0 * ext, cap) if ext > 0.0 else (cap if np.isfinite(cap) else 0.0)
 
 

@@ -105,9 +105,20 @@ def _check_theta(theta, multipole):
         raise ValueError(f"multipole must be 1 (monopole) or 2 (quadrupole), got {multipole}")
 
 
+@njit(cache=True)
+def _eps_ok(e):
+    for i in range(e.shape[0]):
+        if not (np.isfinite(e[i]) and e[i] >= 0.0):
+            return False
+    return True
+
+
 def _check_eps(eps, n, name="eps"):
-    e = np.ascontiguousarray(np.broadcast_to(np.asarray(eps, dtype=np.float64), (n,)))
-    if not np.all(np.isfinite(e)) or np.any(e < 0):
+    if isinstance(eps, np.ndarray) and eps.dtype == np.float64 and eps.shape == (n,) and eps.flags.c_contiguous:
+        e = eps   # the engine's own arrays: no copy, one compiled check
+    else:
+        e = np.ascontiguousarray(np.broadcast_to(np.asarray(eps, dtype=np.float64), (n,)))
+    if not _eps_ok(e):
         raise ValueError(f"{name} (softening) must be finite and >= 0")
     return e
 

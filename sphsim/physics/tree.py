@@ -45,7 +45,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange, get_num_threads
 
-from .parallel import one_thread
+from .parallel import SMALL_ELEMENTWISE, one_thread
 
 LEVELS = 21          # Morton levels per key (21 * 3 = 63 bits)
 MAX_DEPTH = 200      # hard cap on total tree depth (termination guarantee)
@@ -429,71 +429,97 @@ def _leaf_moments(spos, smass, start, count, leaves, bmin, bmax, mass, com, seco
         second[nd, 5] = syz
 
 
-@njit(cache=True, parallel=True)
-def _internal_moments(nodes, leaf, nxt, bmin, bmax, mass, com, second):
-    """Combine children (parallel-axis theorem) for one depth level of nodes."""
-    for ii in prange(nodes.shape[0]):
-        nd = nodes[ii]
-        if leaf[nd]:
-            continue
-        m = 0.0
-        cx = 0.0
-        cy = 0.0
-        cz = 0.0
+@njit(cache=True, inline="always")
+def _combine(nd, leaf, nxt, bmin, bmax, mass, com, second):
+    """Moments of internal node nd from its children (parallel-axis theorem)."""
+    if leaf[nd]:
+        return
+    m = 0.0
+    cx = 0.0
+    cy = 0.0
+    cz = 0.0
+    for d in range(3):
+        bmin[nd, d] = np.inf
+        bmax[nd, d] = -np.inf
+    c = nd + 1
+    end = nxt[nd]
+    while c < end:
+        mc = mass[c]
+        m += mc
+        cx += mc * com[c, 0]
+        cy += mc * com[c, 1]
+        cz += mc * com[c, 2]
         for d in range(3):
-            bmin[nd, d] = np.inf
-            bmax[nd, d] = -np.inf
-        c = nd + 1
-        end = nxt[nd]
-        while c < end:
-            mc = mass[c]
-            m += mc
-            cx += mc * com[c, 0]
-            cy += mc * com[c, 1]
-            cz += mc * com[c, 2]
-            for d in range(3):
-                if bmin[c, d] < bmin[nd, d]:
-                    bmin[nd, d] = bmin[c, d]
-                if bmax[c, d] > bmax[nd, d]:
-                    bmax[nd, d] = bmax[c, d]
-            c = nxt[c]
-        if m > 0.0:
-            cx /= m
-            cy /= m
-            cz /= m
-        else:
-            cx = 0.5 * (bmin[nd, 0] + bmax[nd, 0])
-            cy = 0.5 * (bmin[nd, 1] + bmax[nd, 1])
-            cz = 0.5 * (bmin[nd, 2] + bmax[nd, 2])
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        s3 = 0.0
-        s4 = 0.0
-        s5 = 0.0
-        c = nd + 1
-        while c < end:
-            mc = mass[c]
-            dx = com[c, 0] - cx
-            dy = com[c, 1] - cy
-            dz = com[c, 2] - cz
-            s0 += second[c, 0] + mc * dx * dx
-            s1 += second[c, 1] + mc * dy * dy
-            s2 += second[c, 2] + mc * dz * dz
-            s3 += second[c, 3] + mc * dx * dy
-            s4 += second[c, 4] + mc * dx * dz
-            s5 += second[c, 5] + mc * dy * dz
-            c = nxt[c]
-        mass[nd] = m
-        com[nd, 0] = cx
-        com[nd, 1] = cy
-        com[nd, 2] = cz
-        second[nd, 0] = s0
-        second[nd, 1] = s1
-        second[nd, 2] = s2
-        second[nd, 3] = s3
-        second[nd, 4] = s4
-        second[nd, 5] = s5
+            if bmin[c, d] < bmin[nd, d]:
+                bmin[nd, d] = bmin[c, d]
+            if bmax[c, d] > bmax[nd, d]:
+                bmax[nd, d] = bmax[c, d]
+        c = nxt[c]
+    if m > 0.0:
+        cx /= m
+        cy /= m
+        cz /= m
+    else:
+        cx = 0.5 * (bmin[nd, 0] + bmax[nd, 0])
+        cy = 0.5 * (bmin[nd, 1] + bmax[nd, 1])
+        cz = 0.5 * (bmin[nd, 2] + bmax[nd, 2])
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    s3 = 0.0
+    s4 = 0.0
+    s5 = 0.0
+    c = nd + 1
+    while c < end:
+        mc = mass[c]
+        dx = com[c, 0] - cx
+        dy = com[c, 1] - cy
+        dz = com[c, 2] - cz
+        s0 += second[c, 0] + mc * dx * dx
+        s1 += second[c, 1] + mc * dy * dy
+        s2 += second[c, 2] + mc * dz * dz
+        s3 += second[c, 3] + mc * dx * dy
+        s4 += second[c, 4] + mc * dx * dz
+        s5 += second[c, 5] + mc * dy * dz
+        c = nxt[c]
+    mass[nd] = m
+    com[nd, 0] = cx
+    com[nd, 1] = cy
+    com[nd, 2] = cz
+    second[nd, 0] = s0
+    second[nd, 1] = s1
+    second[nd, 2] = s2
+    second[nd, 3] = s3
+    second[nd, 4] = s4
+    second[nd, 5] = s5
+
+
+@njit(cache=True, parallel=True)
+def _level_moments(depth, leaf, nxt, bmin, bmax, mass, com, second):
+    """Internal-node moments level by level, deepest first, in one call (one compiled call
+    instead of one per level: each call costs ~5-10 us at small N).  Returns the nodes in
+    stable depth order and the level offsets (a counting sort: the same arrays as
+    ``np.argsort(depth, kind='stable')`` and its ``searchsorted`` offsets)."""
+    nn = depth.shape[0]
+    nlev = 0
+    for i in range(nn):
+        if depth[i] + 1 > nlev:
+            nlev = depth[i] + 1
+    off = np.zeros(nlev + 1, dtype=np.int64)
+    for i in range(nn):
+        off[depth[i] + 1] += 1
+    for d in range(nlev):
+        off[d + 1] += off[d]
+    fill = off[:nlev].copy()
+    order = np.empty(nn, dtype=np.int64)
+    for i in range(nn):
+        d = depth[i]
+        order[fill[d]] = i
+        fill[d] += 1
+    for d in range(nlev - 1, -1, -1):
+        for ii in prange(off[d], off[d + 1]):
+            _combine(order[ii], leaf, nxt, bmin, bmax, mass, com, second)
+    return order, off
 
 
 @njit(cache=True, parallel=True)
@@ -531,17 +557,46 @@ def _propagate_max(parent, leaf, out):
             out[p] = out[i]
 
 
+@njit(cache=True)
+def _node_max_serial(vals, start, count, leaves, parent, leaf, out):
+    for li in range(leaves.shape[0]):
+        nd = leaves[li]
+        s = start[nd]
+        m = 0.0
+        for i in range(s, s + count[nd]):
+            if vals[i] > m:
+                m = vals[i]
+        out[nd] = m
+    _propagate_max(parent, leaf, out)
+
+
 def node_max(tree: Tree, sorted_vals: np.ndarray) -> np.ndarray:
-    """Per-node maximum of a per-particle quantity given in *sorted* order (O(N))."""
+    """Per-node maximum of a per-particle quantity given in *sorted* order (O(N)); one
+    serial compiled call below ``SMALL_ELEMENTWISE`` particles."""
     out = np.zeros(tree.n_nodes)
+    if sorted_vals.shape[0] < SMALL_ELEMENTWISE:
+        _node_max_serial(sorted_vals, tree.start, tree.count, tree.leaves, tree.parent, tree.leaf, out)
+        return out
     _leaf_max(sorted_vals, tree.start, tree.count, tree.leaves, out)
     _propagate_max(tree.parent, tree.leaf, out)
     return out
 
 
+@njit(cache=True)
+def _all_finite(a):
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    return True
+
+
 def check_finite(name: str, a: np.ndarray) -> None:
-    """Raise ValueError if ``a`` holds NaN or inf."""
-    if not np.all(np.isfinite(a)):
+    """Raise ValueError if ``a`` holds NaN or inf (one compiled pass over a contiguous
+    float64 array: no temporaries, ~1 us at N = 3000 against ~8 us for np.isfinite + all,
+    which adds up over the ~10 checks of each individual-step substep)."""
+    ok = (_all_finite(a.reshape(-1)) if isinstance(a, np.ndarray) and a.dtype == np.float64
+          and a.flags.c_contiguous else bool(np.all(np.isfinite(a))))
+    if not ok:
         bad = np.flatnonzero(~np.isfinite(np.asarray(a).reshape(len(a), -1)).all(axis=1))
         raise ValueError(
             f"{name} contains NaN or inf (first bad particle index {int(bad[0])}, "
@@ -605,12 +660,7 @@ def _build_tree(pos, mass, ndim, leaf_size, hsml) -> Tree:
     second = np.empty((nn, 6))
     quad = np.empty((nn, 6))
     _leaf_moments(spos, smass, start, count, leaves, bmin, bmax, nmass, com, second)
-    lev_order = np.argsort(depth, kind="stable").astype(np.int64)
-    nlev = int(depth.max()) + 1
-    lev_off = np.searchsorted(depth[lev_order], np.arange(nlev + 1)).astype(np.int64)
-    for d in range(nlev - 1, -1, -1):
-        nodes = lev_order[lev_off[d]:lev_off[d + 1]]
-        _internal_moments(nodes, leaf, nxt, bmin, bmax, nmass, com, second)
+    lev_order, lev_off = _level_moments(depth, leaf, nxt, bmin, bmax, nmass, com, second)
     _quad_from_second(second, quad)
     if hsml is None:
         sh = np.zeros(n)
