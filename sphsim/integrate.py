@@ -170,6 +170,56 @@ def limit_rungs(rung, query, offs, idx, max_jump=2, passes=2):
     return rung
 
 
+@njit(cache=True)
+def _predict_inactive(vel, acc, u, dudt, active, tbeg, length, now, tau, with_u, vout, uout):
+    every = active.shape[0] == 0
+    for i in range(vel.shape[0]):
+        if not every and active[i]:
+            for d in range(3):
+                vout[i, d] = vel[i, d]
+            uout[i] = u[i]
+            continue
+        dt = ((now - tbeg[i]) - 0.5 * length[i]) * tau
+        for d in range(3):
+            vout[i, d] = vel[i, d] + dt * acc[i, d]
+        if with_u:
+            x = u[i] + dt * dudt[i]
+            uout[i] = x if (x > 0.0 or x != x) else 0.0   # np.maximum(x, 0.0), NaN kept
+        else:
+            uout[i] = u[i]
+
+
+def predict_inactive(vel, acc, u, dudt, active, tbeg, length, now, tau, with_u):
+    """Velocities (and, with ``with_u``, energies) of every particle at tick ``now`` of a
+    block: the active (synchronised) particles' own values, and for the inactive ones, which
+    hold half-kicked (mid-step) values, v + (t - t_mid) a and max(u + (t - t_mid) du/dt, 0)
+    with t - t_mid = ((now - tbeg) - L / 2) tau; ``active=None``: every particle predicted
+    that way.  One compiled pass (the same operations as
+    the numpy expressions it replaces, so bitwise the same values, without their five
+    temporaries)."""
+    vout = np.empty_like(vel)
+    uout = np.empty_like(u)
+    if active is None:   # predict every particle (do_block's force-time prediction)
+        active = np.zeros(0, dtype=np.bool_)
+    c = np.ascontiguousarray
+    _predict_inactive(c(vel), c(acc), c(u), c(dudt), c(active), c(tbeg, dtype=np.int64),
+                      c(length, dtype=np.int64), np.int64(now), float(tau),
+                      bool(with_u), vout, uout)
+    return vout, uout
+
+
+@njit(cache=True)
+def _wake_need(rung, query, offs, idx, max_jump, n):
+    need = np.full(n, -1, dtype=np.int64)
+    for k in range(query.shape[0]):
+        r = rung[query[k]] - max_jump
+        for p in range(offs[k], offs[k + 1]):
+            j = idx[p]
+            if r > need[j]:
+                need[j] = r
+    return need
+
+
 def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, dudt, ndim,
             max_jump=2):
     """Wake-up part of the Saitoh & Makino (2009) limiter for block steps, in place.
@@ -191,9 +241,10 @@ def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, 
     offs, idx = lists
     if idx.shape[0] == 0:
         return 0
-    need = np.full(rung.shape[0], -1, dtype=np.int64)
-    src = np.repeat(rung[query] - max_jump, np.diff(offs))
-    np.maximum.at(need, idx, src)  # max is order independent: deterministic
+    # need_j = max over the query rows holding j of rung_i - max_jump (order independent)
+    need = _wake_need(np.ascontiguousarray(rung, dtype=np.int64), np.ascontiguousarray(query, dtype=np.int64),
+                      np.ascontiguousarray(offs, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64),
+                      np.int64(max_jump), rung.shape[0])
     cand = np.flatnonzero(~active & (need > rung))
     if cand.size == 0:
         return 0

@@ -406,9 +406,10 @@ class Simulation:
                 if np.any(self.box > 0):
                     integrate.wrap_periodic(g.pos, self.box)
                 # predicted v, u at the force time: stored values are half-kicked (mid-step) ones
-                since_mid = ((nxt - tbeg) - 0.5 * length) * tau
-                vpred = g.vel + since_mid[:, None] * g.acc
-                upred = np.maximum(g.u + since_mid * g.dudt, 0.0) if hyd_u else g.u
+                vpred, upred = integrate.predict_inactive(g.vel, g.acc, g.u, g.dudt, None, tbeg, length, nxt, tau,
+                                                          hyd_u)
+                if not hyd_u:
+                    upred = g.u
                 self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
                 self.compute_forces(vel=vpred, u=upred, active=None if active.all() else active,
                                     since=(nxt - tbeg) * tau if ic["predict"] else None)
@@ -522,13 +523,8 @@ class Simulation:
         n_old = g.n
         # a view of the gas with its own vel and u (apply reads the rest and never writes it)
         gp = ParticleState(**{f: getattr(g, f) for f in ParticleState.ARRAYS})
-        gp.vel = g.vel.copy()
-        gp.u = g.u.copy()
-        ina = ~active
-        dt_mid = ((nxt - tbeg[ina]) - 0.5 * length[ina]) * tau
-        gp.vel[ina] += dt_mid[:, None] * g.acc[ina]
-        if hyd_u:
-            gp.u[ina] = np.maximum(g.u[ina] + dt_mid * g.dudt[ina], 0.0)
+        gp.vel, gp.u = integrate.predict_inactive(g.vel, g.acc, g.u, g.dudt, active, tbeg, length, nxt,
+                                                  tau, hyd_u)
         counters = (sm.n_created, sm.n_accreted, sm.n_merged)
         gas, sinks, next_id, changed = sm.apply(gp, self.sinks, self.next_id, self.forces, self.box,
                                                 active=active)

@@ -230,3 +230,42 @@ def test_gather_rows_carried_over_accretion_equal_a_regather():
     for a in range(q2.shape[0]):
         assert np.array_equal(np.sort(idx2[offs2[a]:offs2[a + 1]]), np.sort(ri[ro[a]:ro[a + 1]]))
     assert idx2.shape[0] < rows[0][1].shape[0]           # something was removed
+
+
+def test_predicted_values_and_wake_need_equal_the_numpy_expressions():
+    """``integrate.predict_inactive`` (one compiled pass) gives bitwise the numpy
+    expressions it replaced: v + (t - t_mid) a and max(u + (t - t_mid) du/dt, 0) for the
+    inactive particles (active ones copied), or for every particle; and the wake-up's
+    required rungs equal ``np.maximum.at`` over the query rows."""
+    from sphsim import integrate
+    rng = np.random.default_rng(8)
+    n, R = 2000, 9
+    vel, acc = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) * 10
+    u, dudt = rng.uniform(0, 1, n), rng.normal(size=n) * 5   # some predicted u < 0: clipped
+    rung = rng.integers(0, R + 1, n)
+    length = np.left_shift(np.int64(1), R - rung)
+    now = 384
+    tbeg = (now // length) * length - length * (rng.random(n) < 0.3)
+    active = tbeg + length == now
+    tau = 500.0 / 2 ** R
+    v1, u1 = integrate.predict_inactive(vel, acc, u, dudt, active, tbeg, length, now, tau, True)
+    ina = ~active
+    dt_mid = ((now - tbeg[ina]) - 0.5 * length[ina]) * tau
+    v0, u0 = vel.copy(), u.copy()
+    v0[ina] += dt_mid[:, None] * acc[ina]
+    u0[ina] = np.maximum(u[ina] + dt_mid * dudt[ina], 0.0)
+    assert np.array_equal(v1, v0) and np.array_equal(u1, u0) and (u0[ina] == 0).any()
+    _, u2 = integrate.predict_inactive(vel, acc, u, dudt, active, tbeg, length, now, tau, False)
+    assert np.array_equal(u2, u)
+    v3, u3 = integrate.predict_inactive(vel, acc, u, dudt, None, tbeg, length, now, tau, True)
+    since_mid = ((now - tbeg) - 0.5 * length) * tau
+    assert np.array_equal(v3, vel + since_mid[:, None] * acc)
+    assert np.array_equal(u3, np.maximum(u + since_mid * dudt, 0.0))
+    # the wake-up's need_j = max over rows i holding j of rung_i - 2
+    query = np.flatnonzero(active)
+    cnt = rng.integers(0, 12, query.size)
+    offs = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+    idx = rng.integers(0, n, offs[-1]).astype(np.int64)
+    need = np.full(n, -1, dtype=np.int64)
+    np.maximum.at(need, idx, np.repeat(rung[query] - 2, cnt))
+    assert np.array_equal(integrate._wake_need(rung, query, offs, idx, 2, n), need)

@@ -596,12 +596,23 @@ class SinkModel:
         (the force engine's last one) is used when it was built on these positions."""
         from .tree import build_tree, neighbours_gather
         if (tree is not None and tree.n == gas.n and gas.n
-                and np.array_equal(tree.spos, gas.pos[tree.order])):
+                and _same_rows(tree.spos, gas.pos, tree.order)):
             return neighbours_gather(tree, gas.pos, gas.pos[cand], np.full(cand.size, self.racc), box=b)
         if cand.size * gas.n <= 4_000_000:
             return _brute_groups(gas.pos, cand, self.racc, b)
         tree = build_tree(gas.pos, gas.mass, self.ndim)
         return neighbours_gather(tree, gas.pos, gas.pos[cand], np.full(cand.size, self.racc), box=b)
+
+
+@njit(cache=True)
+def _same_rows(spos, pos, order):
+    """np.array_equal(spos, pos[order]) without the gather (stops at the first difference)."""
+    for k in range(order.shape[0]):
+        j = order[k]
+        for d in range(3):
+            if spos[k, d] != pos[j, d]:
+                return False
+    return True
 
 
 @njit(cache=True, parallel=True)
