@@ -33,3 +33,36 @@ def _wide_vectors():
 
 
 _wide_vectors()
+
+
+def _reuse_freed_memory():
+    """Keep freed memory for reuse instead of returning it to the kernel (glibc only).
+
+    A step allocates and frees large arrays (neighbour rows, wave buffers, force arrays:
+    ~70 MB per step at N = 1e5).  glibc serves blocks above 32 MB (and, until its dynamic
+    threshold has grown, above 128 kB) with fresh mmaps and unmaps them on free, so every
+    step pays the kernel's page faults and zeroing again: 2.1e5 fewer minor faults and 0.55
+    CPU-s less system time over a 12-step Evrard 1e5 bench with the settings below (a
+    40 MB array allocated, filled and freed: 4.1 ms -> 2.2 ms), docs/performance.md.
+    Results are unchanged (memory contents are never read before being written).  The
+    process keeps up to 512 MB of freed heap.  Skipped when SPHSIM_MALLOC=system, when any
+    MALLOC_* variable is set (the user's glibc tuning wins) or when glibc is not the C
+    library."""
+    import sys
+    env = _os.environ
+    if (not sys.platform.startswith("linux") or env.get("SPHSIM_MALLOC", "") == "system"
+            or any(k.startswith("MALLOC_") for k in env)):
+        return
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):   # musl or another C library: nothing to tune
+        return
+    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_MAX = -1, -2, -4
+    mallopt(M_TRIM_THRESHOLD, 512 << 20)   # return the heap's top to the kernel only above 512 MB
+    mallopt(M_TOP_PAD, 64 << 20)           # grow the heap in 64 MB steps
+    mallopt(M_MMAP_MAX, 0)                 # large blocks from the heap too (reused after free)
+
+
+_reuse_freed_memory()

@@ -81,9 +81,24 @@ class ParticleState:
         return ParticleState(**{f: np.ascontiguousarray(getattr(self, f)[keep]) for f in self.ARRAYS})
 
     def permute(self, order: np.ndarray) -> None:
-        """Reorder all arrays in place (e.g. along the Morton curve)."""
+        """Reorder all arrays in place (e.g. along the Morton curve).  From 16384 particles
+        on, with the tree's parallel gathers (exact copies: 1.4 ms against 4.7-5.5 ms for
+        numpy's fancy indexing of the 17 arrays at N = 1e5, 1% of an Evrard step)."""
+        from sphsim.physics.parallel import SMALL_ELEMENTWISE
+        if order.shape[0] < SMALL_ELEMENTWISE or order.shape[0] != self.n:
+            for f in self.ARRAYS:
+                setattr(self, f, np.ascontiguousarray(getattr(self, f)[order]))
+            return
+        from sphsim.physics.tree import _gather, _gather_rows
+        order = np.ascontiguousarray(order, dtype=np.int64)
         for f in self.ARRAYS:
-            setattr(self, f, np.ascontiguousarray(getattr(self, f)[order]))
+            a = np.ascontiguousarray(getattr(self, f))
+            if a.ndim == 2 and a.dtype == np.float64:
+                setattr(self, f, _gather_rows(a, order))
+            elif a.ndim == 1:
+                setattr(self, f, _gather(a, order))
+            else:
+                setattr(self, f, np.ascontiguousarray(a[order]))
 
     def copy(self) -> "ParticleState":
         return ParticleState(**{f: getattr(self, f).copy() for f in self.ARRAYS})

@@ -257,3 +257,27 @@ def test_conserved_totals_equal_the_direct_sums():
     # empty gas: zeros
     c0 = conserved(NS(mass=np.zeros(0), pos=np.zeros((0, 3)), vel=np.zeros((0, 3))), None, np.zeros(0), 0.0)
     assert c0["mass"] == 0.0 and c0["e_kin"] == 0.0 and c0["lx"] == 0.0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc tuning is Linux-only")
+def test_freed_memory_is_reused_without_page_faults():
+    """Importing sphsim keeps freed heap memory for reuse (glibc mallopt): allocating,
+    filling and freeing a 40 MB array again costs (almost) no page faults, against ~570
+    per round with SPHSIM_MALLOC=system (fresh mmaps each time, in 2 MB huge pages where
+    numpy asks for them)."""
+    code = ("import resource, numpy as np, sphsim\n"
+            "a = np.empty(5_000_000); a[:] = 1.0; del a\n"
+            "f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+            "for _ in range(5):\n"
+            "    a = np.empty(5_000_000); a[:] = 1.0; del a\n"
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+
+    def faults(mode):
+        out = subprocess.run([sys.executable, "-c", code], env=dict(env, SPHSIM_MALLOC=mode),
+                             capture_output=True, text=True, check=True)
+        return int(out.stdout.split()[-1])
+    sysf = faults("system")
+    if sysf < 500:   # this libc reuses the memory by itself: nothing to compare
+        pytest.skip(f"the C library already reuses freed blocks ({sysf} faults)")
+    assert faults("default") <= max(10, 0.05 * sysf)
