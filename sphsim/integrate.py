@@ -194,9 +194,8 @@ def predict_inactive(vel, acc, u, dudt, active, tbeg, length, now, tau, with_u):
     block: the active (synchronised) particles' own values, and for the inactive ones, which
     hold half-kicked (mid-step) values, v + (t - t_mid) a and max(u + (t - t_mid) du/dt, 0)
     with t - t_mid = ((now - tbeg) - L / 2) tau; ``active=None``: every particle predicted
-    that way.  One compiled pass (the same operations as
-    the numpy expressions it replaces, so bitwise the same values, without their five
-    temporaries)."""
+    that way.  One compiled pass with the same operations as the numpy expressions it
+    replaces (bitwise the same values, without their five temporaries)."""
     vout = np.empty_like(vel)
     uout = np.empty_like(u)
     if active is None:   # predict every particle (do_block's force-time prediction)

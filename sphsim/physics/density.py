@@ -515,20 +515,6 @@ def _box3(box):
     return b
 
 
-@njit(cache=True)
-def _extent(pos):
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    for i in range(pos.shape[0]):
-        for d in range(3):
-            x = pos[i, d]
-            if x < lo[d]:
-                lo[d] = x
-            if x > hi[d]:
-                hi[d] = x
-    return lo, hi
-
-
 def default_hmax(pos, ndim, box):
     """Twice the largest extent of the distribution, at most half the smallest period."""
     box = _box3(box)
@@ -540,8 +526,11 @@ def default_hmax(pos, ndim, box):
             cap = min(cap, 0.5 * box[k])
             ext = max(ext, box[k])
         elif pos.shape[0] > 0:
-            if lo is None:   # one serial compiled pass for all axes (= np.ptp per axis)
-                lo, hi = _extent(np.ascontiguousarray(pos, dtype=np.float64))
+            if lo is None:   # the tree build's bounds pass for all axes (= np.ptp per axis)
+                from .parallel import SMALL_ELEMENTWISE, one_thread
+                from .tree import _bounds
+                with one_thread(pos.shape[0] < SMALL_ELEMENTWISE):
+                    lo, hi, _ = _bounds(np.ascontiguousarray(pos, dtype=np.float64))
             ext = max(ext, float(hi[k] - lo[k]))
     return min(2.0 * ext, cap) if ext > 0.0 else (cap if np.isfinite(cap) else 0.0)
 

@@ -557,27 +557,12 @@ def _propagate_max(parent, leaf, out):
             out[p] = out[i]
 
 
-@njit(cache=True)
-def _node_max_serial(vals, start, count, leaves, parent, leaf, out):
-    for li in range(leaves.shape[0]):
-        nd = leaves[li]
-        s = start[nd]
-        m = 0.0
-        for i in range(s, s + count[nd]):
-            if vals[i] > m:
-                m = vals[i]
-        out[nd] = m
-    _propagate_max(parent, leaf, out)
-
-
 def node_max(tree: Tree, sorted_vals: np.ndarray) -> np.ndarray:
-    """Per-node maximum of a per-particle quantity given in *sorted* order (O(N)); one
-    serial compiled call below ``SMALL_ELEMENTWISE`` particles."""
+    """Per-node maximum of a per-particle quantity given in *sorted* order (O(N)); on the
+    calling thread below ``SMALL_ELEMENTWISE`` particles."""
     out = np.zeros(tree.n_nodes)
-    if sorted_vals.shape[0] < SMALL_ELEMENTWISE:
-        _node_max_serial(sorted_vals, tree.start, tree.count, tree.leaves, tree.parent, tree.leaf, out)
-        return out
-    _leaf_max(sorted_vals, tree.start, tree.count, tree.leaves, out)
+    with one_thread(sorted_vals.shape[0] < SMALL_ELEMENTWISE):
+        _leaf_max(sorted_vals, tree.start, tree.count, tree.leaves, out)
     _propagate_max(tree.parent, tree.leaf, out)
     return out
 
