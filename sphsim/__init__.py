@@ -4,10 +4,28 @@ import os as _os
 
 __version__ = "0.1.0"
 
-# Numba's OpenMP threads busy-wait between parallel regions; on a shared or oversubscribed
-# machine that costs up to 100x per step (measured: 436 ms vs 28 ms per step at N = 300).
-# Passive waiting costs nothing measurable on an idle machine.  A user setting wins.
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+def _thread_wait():
+    """How Numba's OpenMP worker waits between parallel regions (libgomp reads these once).
+
+    By default libgomp spins ~3 ms before sleeping; on a shared or oversubscribed machine
+    that cost up to 100x per step (436 ms vs 28 ms per step at N = 300), so the worker
+    sleeps (``OMP_WAIT_POLICY=PASSIVE``).  Waking a sleeping worker costs 45-90 us per
+    region on the 2-vCPU test host, and an individual-time-step substep enters ~40 regions,
+    so the worker first spins ~0.1 ms (``GOMP_SPINCOUNT=10000``; libgomp counts ~1e5
+    spins per ms), which covers the gaps between a step's regions: idle machine, protostar
+    demo on 2 threads 26.8 -> 24.0 s (individual steps), 67.7 -> 65.6 s (global); two such
+    runs at once on 2 cores 32 -> 41 s each (docs/performance.md).  ``SPHSIM_SPIN=0``
+    keeps the worker purely passive; an ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT`` set by the
+    user wins.  Results never depend on either."""
+    env = _os.environ
+    user = "OMP_WAIT_POLICY" in env or "GOMP_SPINCOUNT" in env
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if not user and env.get("SPHSIM_SPIN", "") != "0":
+        env["GOMP_SPINCOUNT"] = "10000"
+
+
+_thread_wait()
 
 
 def _wide_vectors():

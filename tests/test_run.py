@@ -281,3 +281,21 @@ def test_freed_memory_is_reused_without_page_faults():
     if sysf < 500:   # this libc reuses the memory by itself: nothing to compare
         pytest.skip(f"the C library already reuses freed blocks ({sysf} faults)")
     assert faults("default") <= max(10, 0.05 * sysf)
+
+
+def test_openmp_wait_settings_made_at_import():
+    """`import sphsim` lets the OpenMP worker spin ~0.1 ms and then sleep
+    (GOMP_SPINCOUNT=10000, OMP_WAIT_POLICY=PASSIVE); SPHSIM_SPIN=0 leaves it purely
+    passive, and a user's OMP_WAIT_POLICY or GOMP_SPINCOUNT is left as set."""
+    code = "import os, sphsim; print(os.environ.get('OMP_WAIT_POLICY'), os.environ.get('GOMP_SPINCOUNT'))"
+    base = {k: v for k, v in os.environ.items()
+            if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "SPHSIM_SPIN")}
+
+    def run(**extra):
+        out = subprocess.run([sys.executable, "-c", code], env=dict(base, **extra),
+                             capture_output=True, text=True, check=True)
+        return out.stdout.split()
+    assert run() == ["PASSIVE", "10000"]
+    assert run(SPHSIM_SPIN="0") == ["PASSIVE", "None"]
+    assert run(OMP_WAIT_POLICY="ACTIVE") == ["ACTIVE", "None"]
+    assert run(GOMP_SPINCOUNT="500") == ["PASSIVE", "500"]
