@@ -1,10 +1,11 @@
 """Thread-count control for small work.
 
 Numba's parallel kernels run on an OpenMP thread pool; with ``OMP_WAIT_POLICY=PASSIVE``
-(set by ``sphsim/__init__``) each parallel call wakes the sleeping worker, which costs
-15-40 us, more than the work of an element-wise pass over a few thousand particles (at
-N = 3000, 2 threads vs 1: a kick 48 vs 6.5 us, a drift 51 vs 10 us, the step criteria 63 vs
-31 us; docs/performance.md).  Callers run such calls on the calling thread only.  Results
+(set by ``sphsim/__init__``, with a ~0.1 ms spin first unless ``SPHSIM_SPIN=0``) a parallel
+call after a longer pause wakes the sleeping worker, which costs 15-90 us, more than the
+work of an element-wise pass over a few thousand particles (at N = 3000, 2 threads vs 1:
+a kick 48 vs 6.5 us, a drift 51 vs 10 us, the step criteria 63 vs 31 us;
+docs/performance.md).  Callers run such calls on the calling thread only.  Results
 never depend on the thread count (no reductions across threads), so this changes no result.
 """
 from __future__ import annotations
