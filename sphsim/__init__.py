@@ -14,7 +14,7 @@ def _thread_wait():
     region on the 2-vCPU test host, and an individual-time-step substep enters ~40 regions,
     so the worker first spins ~0.1 ms (``GOMP_SPINCOUNT=10000``; libgomp counts ~1e5
     spins per ms), which covers the gaps between a step's regions: idle machine, protostar
-    demo on 2 threads 26.8 -> 24.0 s (individual steps), 67.7 -> 65.6 s (global); two such
+    demo on 2 threads 27.6 -> 24.6 s (individual steps), 67.1 -> 62.5 s (global); two such
     runs at once on 2 cores 32 -> 41 s each (docs/performance.md).  ``SPHSIM_SPIN=0``
     keeps the worker purely passive; an ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT`` set by the
     user wins.  Results never depend on either."""
