@@ -330,10 +330,13 @@ class ForceCalculator:
 
         (the exponent capped at +-1), so their pressure P(rho_j, u_j) and kernel follow the
         flow to first order instead of lagging by a step; their stored values are untouched."""
-        scratch = gas.copy()
+        # ``compute`` only rebinds the arrays it fills, so the scratch state shares the rest
+        scratch = ParticleState(**{f: getattr(gas, f) for f in ParticleState.ARRAYS})
         if since is not None and self.hydro and gas.n:
             ina = ~active
             x = np.clip(gas.divv[ina] * since[ina], -1.0, 1.0)
+            scratch.rho = gas.rho.copy()
+            scratch.h = gas.h.copy()
             scratch.rho[ina] = gas.rho[ina] * np.exp(-x)
             scratch.h[ina] = gas.h[ina] * np.exp(x / self.ndim)
         self._gactive = active
@@ -341,9 +344,11 @@ class ForceCalculator:
             self.compute(scratch, sinks, vel=vel, u=u)
         finally:
             self._gactive = None
+        idx = np.flatnonzero(active)
         for name in ("acc", "dudt", "pot", "h", "rho", "omega", "P", "cs", "vsig", "divv", "curlv"):
-            a = getattr(gas, name)
-            a[active] = getattr(scratch, name)[active]
+            a, b = getattr(gas, name), getattr(scratch, name)
+            if b is not a:
+                a[idx] = b[idx]
 
     def _sink_gravity(self, gas, sinks, eps, tree, acc, pot, Gm):
         """Sinks feel the gas (tree walk at sink positions) and everything feels the sinks (direct)."""

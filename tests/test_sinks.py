@@ -162,6 +162,31 @@ def test_creation_requires_potential_minimum_and_distance_from_sinks():
     assert model.apply(gas, s, 8, StubForces(), np.zeros(3))[1].n == 2
 
 
+@pytest.mark.parametrize("box", [0.0, 1.0])
+def test_potential_minimum_prefilter_matches_the_group_test(box):
+    """Check 4 run before the groups (``_potential_minima``, with and without a tree) keeps
+    exactly the candidates whose group r < racc holds no particle of lower potential (ties:
+    lower id), so filtering first cannot change which sinks form."""
+    from sphsim.physics.sinks import _brute_groups, _potential_minima
+    from sphsim.physics.tree import build_tree
+    rng = np.random.default_rng(11)
+    n = 1500
+    pos = rng.random((n, 3)) if box else rng.normal(size=(n, 3)) * 0.3
+    pot = -np.exp(-np.sum((pos - 0.5) ** 2, axis=1) / 0.02) + 1e-3 * rng.random(n)
+    pot[::7] = np.round(pot[::7], 2)   # ties, settled by the ids
+    ids = rng.permutation(n).astype(np.uint64)
+    b = np.full(3, box)
+    cand = np.ascontiguousarray(rng.choice(n, 300, replace=False).astype(np.int64))
+    racc = 0.08
+    off, nb = _brute_groups(pos, cand, racc, b)
+    want = np.array([all(not (pot[j] < pot[c] or (pot[j] == pot[c] and ids[j] < ids[c]))
+                         for j in nb[off[q]:off[q + 1]]) for q, c in enumerate(cand)])
+    assert 0 < want.sum() < cand.size   # the test separates the two outcomes
+    tree = build_tree(pos, np.ones(n), 3, leaf_size=8)
+    np.testing.assert_array_equal(_potential_minima(cand, pos, pot, ids, racc, b), want)
+    np.testing.assert_array_equal(_potential_minima(cand, pos, pot, ids, racc, b, tree), want)
+
+
 def test_two_clumps_make_two_sinks_deterministically():
     rng = np.random.default_rng(4)
     a, na = clump_scene(rng, centre=(0.5, 0, 0), v_bulk=(0, 0.3, 0), n_bg=0)

@@ -453,7 +453,7 @@ def _fused_round(tree, pos, mass, H, active, rs, eta, ndim, kid, boxa, tol, max_
     neighbours of each row, else None."""
     from . import tree as T
     q = np.ascontiguousarray(pos[active])
-    keys = T._morton_keys(q, tree.ndim, tree.centre[0], float(tree.half[0]))
+    keys = T.query_keys(q, tree)
     perm = np.argsort(keys, kind="stable").astype(np.int64)
     qs = np.ascontiguousarray(q[perm])
     rq = np.ascontiguousarray(np.abs(rs[perm]))
@@ -515,8 +515,10 @@ def _box3(box):
     return b
 
 
-def default_hmax(pos, ndim, box):
-    """Twice the largest extent of the distribution, at most half the smallest period."""
+def default_hmax(pos, ndim, box, bounds=None):
+    """Twice the largest extent of the distribution, at most half the smallest period.
+    ``bounds`` (lo, hi): the positions' per-axis extremes when already known (a tree's root
+    bounding box, which is exactly those extremes)."""
     box = _box3(box)
     ext = 0.0
     cap = np.inf
@@ -526,6 +528,8 @@ def default_hmax(pos, ndim, box):
             cap = min(cap, 0.5 * box[k])
             ext = max(ext, box[k])
         elif pos.shape[0] > 0:
+            if lo is None and bounds is not None:
+                lo, hi = bounds
             if lo is None:   # the tree build's bounds pass for all axes (= np.ptp per axis)
                 from .parallel import SMALL_ELEMENTWISE, one_thread
                 from .tree import _bounds
@@ -622,7 +626,8 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
             return _ng(tree, pos_, q_, r_, b_)
         if tree.n != n:
             raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
-    hmax = float(h_max) if h_max is not None else default_hmax(pos, ndim, boxa)
+    hmax = (float(h_max) if h_max is not None
+            else default_hmax(pos, ndim, boxa, (tree.bmin[0], tree.bmax[0]) if fused else None))
     per = [boxa[k] for k in range(ndim) if boxa[k] > 0.0]
     periodic_cap = h_max is None and len(per) > 0 and hmax == 0.5 * min(per)
     bad = ~(H > 0.0) | ~np.isfinite(H)

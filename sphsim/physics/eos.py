@@ -21,6 +21,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from .parallel import SMALL_ELEMENTWISE, one_thread
+
 EOS_TYPES = {"isothermal": 0, "polytropic": 1, "adiabatic": 2, "barotropic": 3}
 
 
@@ -76,7 +78,8 @@ def compute_eos(rho, u, eos_id, K=1.0, gamma=5.0 / 3.0, cs0=1.0, rho_crit=1.0):
     u = np.zeros_like(rho) if u is None else np.ascontiguousarray(u, dtype=np.float64)
     P = np.empty_like(rho)
     cs = np.empty_like(rho)
-    _eos(rho, u, eos_id, float(K), float(gamma), float(cs0), float(rho_crit), P, cs)
+    with one_thread(rho.shape[0] < SMALL_ELEMENTWISE):   # 3000 particles: 59 us on 2 threads, 46 on one
+        _eos(rho, u, eos_id, float(K), float(gamma), float(cs0), float(rho_crit), P, cs)
     return P, cs
 
 

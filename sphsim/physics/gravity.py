@@ -1027,6 +1027,22 @@ def _active_mask(active, n):
     return a
 
 
+_EPS_LAST = []
+
+
+def _sorted_eps(tree: Tree, e):
+    """Softenings in the tree's order and their maximum per node. The last tree's are kept:
+    the self-gravity and the sinks' walk in the same tree ask for them twice a force
+    evaluation (a new Tree object, or other values, recompute them)."""
+    last = _EPS_LAST[0] if _EPS_LAST else None
+    if last is not None and last[0] is tree and np.array_equal(last[1], e):
+        return last[2], last[3]
+    seps = _gather(e, tree.order)
+    epsmax = node_max(tree, seps)
+    _EPS_LAST[:] = [(tree, e.copy(), seps, epsmax)]
+    return seps, epsmax
+
+
 def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: int = 2,
                  active=None):
     """Tree self-gravity ``(acc (N, 3), pot (N,))`` of the particles the tree was built on.
@@ -1039,8 +1055,7 @@ def gravity_tree(tree: Tree, pos, mass, eps, G: float, theta: float, multipole: 
     if pos is not None and np.shape(pos)[0] != n:
         raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
     e = _check_eps(eps, n)
-    seps = _gather(e, tree.order)
-    epsmax = node_max(tree, seps)
+    seps, epsmax = _sorted_eps(tree, e)
     theta = float(theta) / (OPEN_SCALE if tree.ndim == 3 else OPEN_SCALE_2D)
     # groups of up to 32 particles, at most N / 64: a bigger group at small N opens more
     # nodes (smaller errors, and the errors depend less on theta), but the float32 pair pass
@@ -1095,8 +1110,7 @@ def _gravity_tree_at(tree, pos, mass, eps, points, eps_points, G, theta, multipo
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     check_finite("points", pts)
     pe = _check_eps(eps_points, pts.shape[0], "eps_points")
-    seps = _gather(_check_eps(eps, tree.n), tree.order)
-    epsmax = node_max(tree, seps)
+    seps, epsmax = _sorted_eps(tree, _check_eps(eps, tree.n))
     if pts.shape[0] == 0:
         return np.zeros((0, 3)), np.zeros(0)
     theta = float(theta) / (OPEN_SCALE_POINTS if tree.ndim == 3 else OPEN_SCALE_2D)
@@ -1113,7 +1127,8 @@ def gravity_direct(pos, mass, eps, G: float, active=None):
     e = _check_eps(eps, n)
     idx = (np.arange(n, dtype=np.int64) if active is None
            else np.flatnonzero(_active_mask(active, n)).astype(np.int64))
-    acc_t, pot_t = _direct(pos, mass, e, pos[idx], e[idx], idx, float(G))
+    with one_thread(n * idx.shape[0] < 4 * SMALL_ELEMENTWISE):   # e.g. the sinks on each other
+        acc_t, pot_t = _direct(pos, mass, e, pos[idx], e[idx], idx, float(G))
     acc = np.zeros((n, 3))
     pot = np.zeros(n)
     acc[idx] = acc_t

@@ -51,6 +51,7 @@ from numba import get_num_threads, njit, prange
 
 from .density import _box3, _lane_sum, min_image
 from .kernels import kernel_dshape, kernel_norm
+from .parallel import SMALL_ELEMENTWISE, one_thread
 
 
 @njit(parallel=True, cache=True)
@@ -620,7 +621,10 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     with np.errstate(divide="ignore", invalid="ignore"):
         A = P / (omega * rho * rho)
         B = 1.0 / (omega * rho)
-    pk = _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal) if packed else None
+    pk = None
+    if packed:
+        with one_thread(n < SMALL_ELEMENTWISE):   # 3000 rows: 51 us on 2 threads, 33 us on one
+            pk = _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal)
     flags = np.empty(nbr.shape[0] if gather_rows is not None else 0, dtype=np.uint8)
     nflag = np.zeros(n if gather_rows is not None else 0, dtype=np.int64)
     none8 = np.empty(0, dtype=np.uint8)

@@ -57,6 +57,8 @@ import numpy as np
 from numba import njit, prange
 
 from .gravity import H_FACTOR, _pair
+from .parallel import SMALL_ELEMENTWISE, one_thread
+from .tree import _box_dist2
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -523,8 +525,9 @@ class SinkModel:
 
         # 1. accretion onto existing sinks
         if sinks.n and gas.n:
-            tgt = _accretion_targets(gas.pos, gas.vel, sinks.pos, sinks.vel, sinks.mass, sinks.racc,
-                                     G, self.strict, b)
+            with one_thread(gas.n * sinks.n < 4 * SMALL_ELEMENTWISE):   # 3000 x 3: 77 us on 2 threads, 19 on one
+                tgt = _accretion_targets(gas.pos, gas.vel, sinks.pos, sinks.vel, sinks.mass, sinks.racc,
+                                         G, self.strict, b)
             acc_idx = np.flatnonzero(tgt >= 0)
             if acc_idx.size:
                 _absorb(sinks.pos, sinks.vel, sinks.mass, sinks.spin, tgt, acc_idx, gas.pos, gas.vel,
@@ -543,7 +546,15 @@ class SinkModel:
             if cand.size:
                 order = np.lexsort((gas.ids[cand], gas.pot[cand]))
                 cand = np.ascontiguousarray(cand[order])
-                off, nb = self._groups(gas, cand, b, getattr(forces, "tree", None))
+                tree = getattr(forces, "tree", None)
+                if not (tree is not None and tree.n == gas.n and _same_rows(tree.spos, gas.pos, tree.order)):
+                    tree = None
+                # check 4 first, without the groups: most candidates near a collapsing core
+                # have a neighbour of lower potential within racc (exactly the test of
+                # _select_creations, so the chosen sinks are the same)
+                cand = cand[_potential_minima(cand, gas.pos, gas.pot, gas.ids, self.racc, b, tree)]
+            if cand.size:
+                off, nb = self._groups(gas, cand, b, tree)
                 uth = (np.ascontiguousarray(getattr(forces, 'support_thermal_specific', forces.thermal_specific)(gas),
                                             dtype=np.float64)
                        if self.check_bound else np.zeros(gas.n))
@@ -593,15 +604,81 @@ class SinkModel:
 
     def _groups(self, gas, cand, b, tree=None):
         """CSR neighbour lists (|x_j - x_c| < racc, c included) of the candidates; ``tree``
-        (the force engine's last one) is used when it was built on these positions."""
+        (the force engine's last one, already checked to be built on these positions) is
+        used when given."""
         from .tree import build_tree, neighbours_gather
-        if (tree is not None and tree.n == gas.n and gas.n
-                and _same_rows(tree.spos, gas.pos, tree.order)):
+        if tree is not None:
             return neighbours_gather(tree, gas.pos, gas.pos[cand], np.full(cand.size, self.racc), box=b)
         if cand.size * gas.n <= 4_000_000:
             return _brute_groups(gas.pos, cand, self.racc, b)
         tree = build_tree(gas.pos, gas.mass, self.ndim)
         return neighbours_gather(tree, gas.pos, gas.pos[cand], np.full(cand.size, self.racc), box=b)
+
+
+def _potential_minima(cand, pos, pot, ids, racc, box, tree=None):
+    """Boolean mask of the candidates c with phi_c <= phi_j for every j with |x_j - x_c| <
+    racc (ties: the lower id; creation check 4), each search stopping at the first j that
+    fails it. ``tree`` (built on ``pos``) prunes the search; without it every particle is
+    scanned. Distances are computed as in the group searches, so a candidate passes here
+    exactly when its group has no particle of lower potential."""
+    cand = np.ascontiguousarray(cand, dtype=np.int64)
+    if tree is None:
+        return _minima_brute(cand, pos, pot, ids, float(racc), box)
+    return _minima_tree(cand, pos, pot, ids, float(racc), box, tree.spos, tree.order, tree.next,
+                        tree.leaf, tree.start, tree.count, tree.bmin, tree.bmax)
+
+
+@njit(cache=True, inline="always")
+def _lower(pot, ids, j, c):
+    return pot[j] < pot[c] or (pot[j] == pot[c] and ids[j] < ids[c])
+
+
+@njit(cache=True)
+def _minima_brute(cand, pos, pot, ids, r, box):
+    r2 = r * r
+    keep = np.ones(cand.shape[0], dtype=np.bool_)
+    for q in range(cand.shape[0]):
+        c = cand[q]
+        for j in range(pos.shape[0]):
+            dx = _mi(pos[j, 0] - pos[c, 0], box[0])
+            dy = _mi(pos[j, 1] - pos[c, 1], box[1])
+            dz = _mi(pos[j, 2] - pos[c, 2], box[2])
+            if dx * dx + dy * dy + dz * dz < r2 and _lower(pot, ids, j, c):
+                keep[q] = False
+                break
+    return keep
+
+
+@njit(cache=True)
+def _minima_tree(cand, pos, pot, ids, r, box, spos, order, nxt, leaf, start, count, bmin, bmax):
+    r2 = r * r
+    nn = nxt.shape[0]
+    keep = np.ones(cand.shape[0], dtype=np.bool_)
+    for q in range(cand.shape[0]):
+        c = cand[q]
+        q0 = pos[c, 0]
+        q1 = pos[c, 1]
+        q2 = pos[c, 2]
+        nd = 0
+        while nd < nn:
+            if _box_dist2(q0, q1, q2, bmin, bmax, nd, box) >= r2:
+                nd = nxt[nd]
+                continue
+            if leaf[nd]:
+                s = start[nd]
+                for k in range(s, s + count[nd]):
+                    dx = _mi(spos[k, 0] - q0, box[0])
+                    dy = _mi(spos[k, 1] - q1, box[1])
+                    dz = _mi(spos[k, 2] - q2, box[2])
+                    if dx * dx + dy * dy + dz * dz < r2 and _lower(pot, ids, order[k], c):
+                        keep[q] = False
+                        break
+                if not keep[q]:
+                    break
+                nd = nxt[nd]
+            else:
+                nd += 1
+    return keep
 
 
 @njit(cache=True)

@@ -158,6 +158,14 @@ def _morton_keys(pos, ndim, centre, half):
     return keys
 
 
+def query_keys(q, tree: "Tree"):
+    """Morton keys of query points ``q`` (M, 3) on the tree's root cell; one thread below
+    ``SMALL_ELEMENTWISE`` points (physics.parallel: 3000 points took 60 us on 2 threads,
+    21 us on one)."""
+    with one_thread(q.shape[0] < SMALL_ELEMENTWISE):
+        return _morton_keys(q, tree.ndim, tree.centre[0], float(tree.half[0]))
+
+
 @njit(cache=True)
 def _keys_serial(pos, s, e, ndim, centre, half, keys):
     lo0 = centre[0] - half
@@ -1205,7 +1213,7 @@ def neighbours_gather(tree: Tree, pos, query_pos, radius, box=None):
     m = q.shape[0]
     if m == 0:
         return np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    keys = _morton_keys(q, tree.ndim, tree.centre[0], float(tree.half[0]))
+    keys = query_keys(q, tree)
     perm = np.argsort(keys, kind="stable").astype(np.int64)
     qs = np.ascontiguousarray(q[perm])
     rs = np.ascontiguousarray(np.abs(r[perm]))
