@@ -39,17 +39,11 @@ def remap_rows(candidates, keep, n_old):
     """``(query, offsets, idx)`` gather rows over ``n_old`` particles -> the same rows over
     the survivors ``keep`` (ascending old indices): rows of removed queries and entries of
     removed particles dropped, the rest renumbered, order kept."""
+    from sphsim.physics.tree import remap_csr
     q, offs, idx = candidates
-    new = np.full(n_old, -1, dtype=np.int64)
-    new[keep] = np.arange(keep.shape[0], dtype=np.int64)
-    keepq = new[q] >= 0
-    row = np.repeat(np.arange(q.shape[0], dtype=np.int64), np.diff(offs))
-    ni = new[idx]
-    ok = keepq[row] & (ni >= 0)
-    cnt = np.bincount(row[ok], minlength=q.shape[0])[keepq]
-    offs2 = np.zeros(cnt.shape[0] + 1, dtype=np.int64)
-    np.cumsum(cnt, out=offs2[1:])
-    return new[q[keepq]], offs2, np.ascontiguousarray(ni[ok])
+    return remap_csr(np.ascontiguousarray(q, dtype=np.int64), np.ascontiguousarray(offs, dtype=np.int64),
+                     np.ascontiguousarray(idx, dtype=np.int64), np.ascontiguousarray(keep, dtype=np.int64),
+                     int(n_old))
 
 
 class ForceCalculator:

@@ -1591,3 +1591,34 @@ def concat_rows(o1, i1, o2, i2):
     out = np.empty(int(off[-1]), dtype=np.int64)
     _concat_fill(o1, np.asarray(i1, dtype=np.int64), o2, np.asarray(i2, dtype=np.int64), off, out)
     return off, out
+
+
+@njit(cache=True)
+def remap_csr(q, offs, idx, keep, n_old):
+    """Gather rows ``(q, offs, idx)`` over ``n_old`` particles -> the same rows over the
+    survivors ``keep`` (ascending old indices): rows of removed queries and entries of
+    removed particles dropped, the rest renumbered, order kept (one serial pass)."""
+    new = np.full(n_old, -1, dtype=np.int64)
+    for k in range(keep.shape[0]):
+        new[keep[k]] = k
+    m = 0
+    for a in range(q.shape[0]):
+        if new[q[a]] >= 0:
+            m += 1
+    q2 = np.empty(m, dtype=np.int64)
+    offs2 = np.zeros(m + 1, dtype=np.int64)
+    idx2 = np.empty(idx.shape[0], dtype=np.int64)
+    r = 0
+    w = 0
+    for a in range(q.shape[0]):
+        if new[q[a]] < 0:
+            continue
+        q2[r] = new[q[a]]
+        for p in range(offs[a], offs[a + 1]):
+            j = new[idx[p]]
+            if j >= 0:
+                idx2[w] = j
+                w += 1
+        r += 1
+        offs2[r] = w
+    return q2, offs2, idx2[:w].copy()
