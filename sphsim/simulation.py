@@ -517,7 +517,7 @@ class Simulation:
         indices, or None when nothing changed."""
         sm = self.sink_model
         g = self.gas
-        if not sm.may_act(g, self.sinks, active, self.box):
+        if not sm.may_act(g, self.sinks, active, self.box, self.forces):
             return None
         t1 = _time.perf_counter()
         n_old = g.n

@@ -151,6 +151,11 @@ def test_creation_requires_potential_minimum_and_distance_from_sinks():
     g.rho[:] = 1.0
     g.rho[far] = 1e3
     assert model.apply(g, SinkState.empty(0), 1, StubForces(), np.zeros(3))[1].n == 0
+    # the pre-check with the engine's data sees that as well (and the plain one does not)
+    every = np.ones(g.n, dtype=np.bool_)
+    assert not model.may_act(g, SinkState.empty(0), every, np.zeros(3), StubForces())
+    assert model.may_act(g, SinkState.empty(0), every, np.zeros(3))
+    assert model.may_act(gas, SinkState.empty(0), every, np.zeros(3), StubForces())
     # a sink (unable to accrete: very light) sitting 1.5 racc away blocks creation
     s = SinkState.empty(0)
     s.append(gas.pos[:n_clump].mean(0) + np.array([0.15, 0, 0]), np.zeros(3), 1e-12, 7, 0.1)
@@ -326,6 +331,12 @@ def test_merging_conserves_and_keeps_the_heavier_id():
     assert changed and s2.n == 2 and s2.ids.tolist() == [4, 5]
     assert s2.mass[0] == 3.0 and s2.racc[0] == 0.1
     assert_conserved(before, totals(g2, s2))
+    # the substep pre-check sees the close pair (the gas is below the threshold, outside the sinks)
+    active = np.ones(1, dtype=np.bool_)
+    assert SinkModel(dict(CFG, merge=True), G, 3).may_act(gas, s, active, np.zeros(3), StubForces())
+    assert not SinkModel(CFG, G, 3).may_act(gas, s, active, np.zeros(3), StubForces())
+    apart = SinkState(**{f: getattr(s, f)[[0, 2]] for f in s.ARRAYS})   # 0.9 apart
+    assert not SinkModel(dict(CFG, merge=True), G, 3).may_act(gas, apart, active, np.zeros(3), StubForces())
     # an unbound fly-by does not merge
     s = SinkState.empty(0)
     s.append([0.0, 0, 0], [0.0, 0, 0], 1e-3, 3, 0.1)

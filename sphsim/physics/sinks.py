@@ -101,6 +101,21 @@ def _inside_any(pos, spos, sracc, box):
 
 
 @njit(cache=True)
+def _any_close_pair(spos, sracc, box):
+    """Some pair of sinks closer than both accretion radii (the merge distance test)."""
+    ns = spos.shape[0]
+    for i in range(ns):
+        for j in range(i + 1, ns):
+            dx = _mi(spos[j, 0] - spos[i, 0], box[0])
+            dy = _mi(spos[j, 1] - spos[i, 1], box[1])
+            dz = _mi(spos[j, 2] - spos[i, 2], box[2])
+            lim = sracc[i] if sracc[i] < sracc[j] else sracc[j]
+            if dx * dx + dy * dy + dz * dz < lim * lim:
+                return True
+    return False
+
+
+@njit(cache=True)
 def _indices_above(rho, thr, k):
     out = np.empty(k, dtype=np.int64)
     j = 0
@@ -593,14 +608,33 @@ class SinkModel:
             gas = gas.subset(self.last_keep)
         return gas, sinks, next_id, changed
 
-    def may_act(self, gas, sinks, active, box) -> bool:
-        """Cheap pre-check for ``apply(..., active=active)``: an active particle above the
-        density threshold, or any particle inside an accretion radius."""
+    def may_act(self, gas, sinks, active, box, forces=None) -> bool:
+        """Pre-check for ``apply(..., active=active)``: False only when that call would
+        change nothing. Without ``forces``: no active particle above the density threshold
+        and no particle inside an accretion radius. With it (the engine, for its last tree
+        and softening), creation is tested as far as ``apply`` tests it before the groups:
+        an active particle above the threshold that passes checks 2-4 (outside the sinks'
+        exclusion spheres, div v < 0, a potential minimum within racc); and merging as far
+        as a pair of sinks closer than both accretion radii."""
         if gas.n == 0:
             return False
-        if _count_above_masked(gas.rho, active, self.threshold):
+        b = self._box(box)
+        if sinks.n > 0 and _inside_any(gas.pos, sinks.pos, sinks.racc, b):
             return True
-        return sinks.n > 0 and _inside_any(gas.pos, sinks.pos, sinks.racc, self._box(box))
+        if self.merge and sinks.n > 1 and _any_close_pair(sinks.pos, sinks.racc, b):
+            return True
+        if not _count_above_masked(gas.rho, active, self.threshold):
+            return False
+        if forces is None:
+            return True
+        cand = _indices_above(gas.rho, self.threshold, _count_above(gas.rho, self.threshold))
+        cand = _viable(cand[active[cand]], gas.pos, gas.divv, sinks.pos, sinks.racc, self.racc, b)
+        if not cand.size:
+            return False
+        tree = getattr(forces, "tree", None)
+        if not (tree is not None and tree.n == gas.n and _same_rows(tree.spos, gas.pos, tree.order)):
+            tree = None
+        return bool(_potential_minima(cand, gas.pos, gas.pot, gas.ids, self.racc, b, tree).any())
 
     def _groups(self, gas, cand, b, tree=None):
         """CSR neighbour lists (|x_j - x_c| < racc, c included) of the candidates; ``tree``
