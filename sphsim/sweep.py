@@ -435,6 +435,30 @@ def _pid_alive(pid: int) -> bool:
         return True
 
 
+def _stop_local_runs(points) -> int:
+    """Ask the runs of ``points`` that this host started to stop now, not when Dask has shut
+    their workers down (3.4 s measured for two workers): SIGUSR1, which the run's
+    parent-death handler (``_child``) turns into a single SIGINT, so the run writes a
+    checkpoint and exits 130, and the worker's death later adds no second SIGINT.
+    Returns the number of runs signalled."""
+    sig = getattr(signal, "SIGUSR1", None)
+    if sig is None:
+        return 0
+    host, n = socket.gethostname(), 0
+    for p in points:
+        lk = _read_json(os.path.join(p.dir, LOCK))
+        if not lk or lk.get("host") != host:
+            continue
+        pid = int(lk.get("pid", -1))
+        if pid > 0 and _pid_alive(pid):
+            try:
+                os.kill(pid, sig)
+                n += 1
+            except OSError:
+                pass
+    return n
+
+
 def _wait_for_lock(pointdir: str, echo=None, timeout: float = 300.0) -> None:
     """A run still alive in POINTDIR (left by a killed sweep or a dead worker, same host): ask it
     to stop (SIGINT: it checkpoints) and wait for it; a stale lock is removed."""
@@ -644,6 +668,8 @@ def _execute(todo, points, keys, summary, config_abs, sets, workers, threads, sc
     except KeyboardInterrupt:
         interrupted = True
         echo("interrupted: stopping the workers (runs write a checkpoint and exit)")
+        if not scheduler:
+            _stop_local_runs(todo)
         for p in todo:
             if p.row.get("status") == "pending":
                 p.row = {"status": "interrupted", "message": "sweep interrupted; rerun to resume"}

@@ -29,6 +29,9 @@ output: {snapshot_dt: 0.02}
 LONG_T_END = 2.0  # ~4000 steps of 50 particles: several seconds even on an idle machine
 LONG = TINY.replace("t_end: 0.04", f"t_end: {LONG_T_END}").replace(
     "snapshot_dt: 0.02}", "snapshot_dt: 0.5, checkpoint_wall_s: 0.1}") + "integrator: {dt_max: 0.0005}\n"
+# for the SIGTERM test: a LONG run (2.8 s) could end before both points had checkpointed and
+# the signal had reached them (3.4 s while runs were stopped only by their workers' death)
+LONGER = LONG.replace(f"t_end: {LONG_T_END}", "t_end: 6.0")   # ~12000 steps, ~8 s a point
 
 
 def rows(d):
@@ -192,7 +195,7 @@ def test_killed_sweep_resumes_on_rerun(tmp_path):
 def test_sigterm_stops_runs_with_checkpoint_and_rerun_resumes(tmp_path):
     """SIGTERM to the sweep alone (as scancel does): exit 130, every running point got SIGINT
     (PR_SET_PDEATHSIG when its worker stopped) and wrote an exit checkpoint; the rerun resumes."""
-    cfg = write_yaml(tmp_path / "long.yaml", LONG)
+    cfg = write_yaml(tmp_path / "long.yaml", LONGER)
     out = str(tmp_path / "sw")
     args = ["sweep", cfg, "--grid", "physics.eos.K=0.2,0.5", "--out", out, "--workers", "2"]
     p = subprocess.Popen([sys.executable, "-m", "sphsim.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
