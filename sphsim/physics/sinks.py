@@ -553,21 +553,7 @@ class SinkModel:
 
         # 2. creation
         if n_above:
-            cand = _indices_above(gas.rho, self.threshold, n_above)
-            cand = cand[~removed[cand]]
-            if active is not None:
-                cand = cand[active[cand]]
-            cand = _viable(cand, gas.pos, gas.divv, sinks.pos, sinks.racc, self.racc, b)
-            if cand.size:
-                order = np.lexsort((gas.ids[cand], gas.pot[cand]))
-                cand = np.ascontiguousarray(cand[order])
-                tree = getattr(forces, "tree", None)
-                if not (tree is not None and tree.n == gas.n and _same_rows(tree.spos, gas.pos, tree.order)):
-                    tree = None
-                # check 4 first, without the groups: most candidates near a collapsing core
-                # have a neighbour of lower potential within racc (exactly the test of
-                # _select_creations, so the chosen sinks are the same)
-                cand = cand[_potential_minima(cand, gas.pos, gas.pot, gas.ids, self.racc, b, tree)]
+            cand, tree = self._candidates(gas, sinks, active, b, forces, n_above, removed)
             if cand.size:
                 off, nb = self._groups(gas, cand, b, tree)
                 uth = (np.ascontiguousarray(getattr(forces, 'support_thermal_specific', forces.thermal_specific)(gas),
@@ -627,14 +613,31 @@ class SinkModel:
             return False
         if forces is None:
             return True
-        cand = _indices_above(gas.rho, self.threshold, _count_above(gas.rho, self.threshold))
-        cand = _viable(cand[active[cand]], gas.pos, gas.divv, sinks.pos, sinks.racc, self.racc, b)
-        if not cand.size:
-            return False
+        n_above = _count_above(gas.rho, self.threshold)
+        return self._candidates(gas, sinks, active, b, forces, n_above)[0].size > 0
+
+    def _candidates(self, gas, sinks, active, b, forces, n_above, removed=None):
+        """The particles that pass creation checks 1-4 (above the threshold, not accreted in
+        this pass, active if a mask is given, converging, outside the sinks' exclusion
+        spheres, a potential minimum within racc), in priority order (increasing potential,
+        then id), and the engine's tree when it was built on these positions (else None).
+        Check 4 runs before any group is built: near a collapsing core most candidates have
+        a neighbour of lower potential (``_potential_minima``, the same test as
+        ``_select_creations``)."""
+        cand = _indices_above(gas.rho, self.threshold, n_above)
+        if removed is not None:
+            cand = cand[~removed[cand]]
+        if active is not None:
+            cand = cand[active[cand]]
+        cand = _viable(cand, gas.pos, gas.divv, sinks.pos, sinks.racc, self.racc, b)
         tree = getattr(forces, "tree", None)
         if not (tree is not None and tree.n == gas.n and _same_rows(tree.spos, gas.pos, tree.order)):
             tree = None
-        return bool(_potential_minima(cand, gas.pos, gas.pot, gas.ids, self.racc, b, tree).any())
+        if cand.size:
+            order = np.lexsort((gas.ids[cand], gas.pot[cand]))
+            cand = np.ascontiguousarray(cand[order])
+            cand = cand[_potential_minima(cand, gas.pos, gas.pot, gas.ids, self.racc, b, tree)]
+        return cand, tree
 
     def _groups(self, gas, cand, b, tree=None):
         """CSR neighbour lists (|x_j - x_c| < racc, c included) of the candidates; ``tree``
@@ -685,6 +688,8 @@ def _minima_brute(cand, pos, pot, ids, r, box):
 
 @njit(cache=True)
 def _minima_tree(cand, pos, pot, ids, r, box, spos, order, nxt, leaf, start, count, bmin, bmax):
+    """``_potential_minima`` with the tree: ``tree._gather_walk``'s stackless walk (the same
+    pruning and distances), left at the first particle of lower potential."""
     r2 = r * r
     nn = nxt.shape[0]
     keep = np.ones(cand.shape[0], dtype=np.bool_)
