@@ -147,6 +147,34 @@ def test_bad_point_fails_others_finish(tmp_path):
     assert rs["1.6667"]["status"] == "finished" and float(rs["1.6667"]["time"]) == pytest.approx(0.04)
 
 
+def test_interrupt_signals_the_runs_of_this_host_only(tmp_path):
+    """On an interrupt the sweep sends SIGUSR1 (the run's parent-death signal, turned into one
+    SIGINT there) to the runs its lock files name on this host; a lock of another host, a
+    dead pid or a point without a lock is left alone."""
+    import socket
+    code = "import signal, sys, time; signal.signal(signal.SIGUSR1, lambda *a: sys.exit(7)); print(1, flush=True); time.sleep(60)"
+    procs, points = [], []
+    for k, host in enumerate([socket.gethostname(), "elsewhere.example", None]):
+        d = tmp_path / f"p{k}"
+        d.mkdir()
+        pr = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        pr.stdout.readline()   # the handler is installed
+        if host is not None:
+            S._write_json(str(d / S.LOCK), {"host": host, "pid": pr.pid})
+        procs.append(pr)
+        points.append(S.Point(values=[], name=f"p{k}", dir=str(d)))
+    try:
+        assert S._stop_local_runs(points) == 1
+        assert procs[0].wait(timeout=20) == 7
+        time.sleep(0.3)
+        assert procs[1].poll() is None and procs[2].poll() is None
+    finally:
+        for pr in procs:
+            if pr.poll() is None:
+                pr.kill()
+            pr.wait()
+
+
 def test_killed_sweep_resumes_on_rerun(tmp_path):
     cfg = write_yaml(tmp_path / "long.yaml", LONG)
     out = str(tmp_path / "sw")
