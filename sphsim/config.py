@@ -129,7 +129,7 @@ class IntegratorCfg(_M):
     eta_accel: float = Field(0.05, gt=0, le=1.0, description="acceleration criterion dt <= sqrt(eta_accel * h / |a|)")
     dt_max: Optional[float] = Field(None, gt=0, description="largest allowed step (null: snapshot_dt)")
     dt_min: float = Field(1e-12, gt=0, description="a step below this stops the run (exit 3)")
-    timesteps: Literal["global", "individual"] = Field("global", description="global step, or individual power-of-two block steps")
+    timesteps: Literal["global", "individual"] = Field("global", description="global step, or individual power-of-two block steps (the collapse scene configs use them; README)")
     max_rungs: int = Field(12, ge=0, le=30, description="individual steps: depth of the power-of-two hierarchy")
     min_rung: int = Field(0, ge=0, le=30, description="individual steps: every particle on at least this rung (testing)")
     limiter: bool = Field(True, description="individual steps: Saitoh & Makino (2009) limiter, steps <= 4x neighbours'")
