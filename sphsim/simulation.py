@@ -394,7 +394,7 @@ class Simulation:
             dt_sub = (nxt - tick) * tau
             active = tend == nxt
             # a substep with few active particles runs on one thread: waking the pool's
-            # worker for each of its ~40 parallel regions costs more than it saves
+            # worker for its walks costs more than it saves
             # (physics.parallel.SMALL_SUBSTEP; results do not depend on the thread count)
             with one_thread(int(np.count_nonzero(active)) < SMALL_SUBSTEP):
                 if self.sinks.n:

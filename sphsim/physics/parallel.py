@@ -43,9 +43,11 @@ class one_thread:
 _serial = threading.local()
 
 
-SMALL_SUBSTEP = 500
+SMALL_SUBSTEP = 100
 """Individual time steps: a substep with fewer active particles than this runs on one
-thread.  Half the protostar run's substeps have fewer than 300 active particles (a third
-fewer than 50), and each of a substep's ~40 parallel regions wakes the pool's worker:
-20-250 us per region on the 2-vCPU test host, 2-11 ms per substep, more than the second
-thread saves below a few hundred active particles (docs/performance.md)."""
+thread.  A third of the protostar run's substeps have fewer than 50 active particles;
+their walks are too short to pay for waking the pool's worker.  Since the element-wise
+passes run on one thread below ``SMALL_ELEMENTWISE`` anyway, only the density, hydro and
+gravity walks are left to a substep's two threads, and they pay from ~100 active on: the
+protostar's 9500 -> 12000 yr segment (2 threads) took 8.7-9.0 s at 500, 8.3-8.5 s at 300,
+7.9-8.5 s at 30-150 and 8.1-8.5 s at 1 (docs/performance.md)."""
