@@ -323,16 +323,18 @@ class ForceCalculator:
             rho_j(t) = rho_j exp(-(div v)_j dt),   h_j(t) = h_j exp((div v)_j dt / ndim),
 
         (the exponent capped at +-1), so their pressure P(rho_j, u_j) and kernel follow the
-        flow to first order instead of lagging by a step; their stored values are untouched."""
+        flow to first order instead of lagging by a step; their stored values are untouched.
+        The active particles' h is predicted the same way: the density solve starts from
+        it (the solved h does not depend on the start beyond the tolerance, and a start one
+        step closer saves ~5% of the solve's Newton work)."""
         # ``compute`` only rebinds the arrays it fills, so the scratch state shares the rest
         scratch = ParticleState(**{f: getattr(gas, f) for f in ParticleState.ARRAYS})
         if since is not None and self.hydro and gas.n:
             ina = ~active
-            x = np.clip(gas.divv[ina] * since[ina], -1.0, 1.0)
+            x = np.clip(gas.divv * since, -1.0, 1.0)
             scratch.rho = gas.rho.copy()
-            scratch.h = gas.h.copy()
-            scratch.rho[ina] = gas.rho[ina] * np.exp(-x)
-            scratch.h[ina] = gas.h[ina] * np.exp(x / self.ndim)
+            scratch.rho[ina] = gas.rho[ina] * np.exp(-x[ina])
+            scratch.h = gas.h * np.exp(x / self.ndim)
         self._gactive = active
         try:
             self.compute(scratch, sinks, vel=vel, u=u)
