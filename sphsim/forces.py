@@ -202,7 +202,20 @@ class ForceCalculator:
             e = self.ecfg
             from sphsim.physics import eos
             t0 = _t.perf_counter()
-            gas.P, gas.cs = eos.compute_eos(gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
+            if act is not None and cand and xtra and 4 * self.candidates[0].shape[0] < n:
+                # a small active subset: P, c_s of the particles its pairs read (the active
+                # ones, their gather rows, their one-sided inactive neighbours); the rest are
+                # never read and not merged back
+                need = np.zeros(n, dtype=np.bool_)
+                need[self.candidates[0]] = True
+                need[cand[0][1]] = True
+                need[xtra[0][1]] = True
+                P, cs = gas.P.copy(), gas.cs.copy()
+                eos.compute_eos_at(np.flatnonzero(need), gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"],
+                                   e["rho_crit"], P, cs)
+                gas.P, gas.cs = P, cs
+            else:
+                gas.P, gas.cs = eos.compute_eos(gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
             v = self.vcfg
             # the density solver's gather rows serve hydro (their one-sided pairs added there;
             # for an active subset from the solver's one-sided inactive neighbours and the

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from sphsim.physics.eos import EOS_TYPES, compute_eos, eos_id, thermal_energy_u
+from sphsim.physics.eos import EOS_TYPES, compute_eos, compute_eos_at, eos_id, thermal_energy_u
 
 rho = np.geomspace(1e-3, 1e3, 25)
 
@@ -54,3 +54,19 @@ def test_bad_input():
         compute_eos(rho, None, 0, cs0=0.0)
     with pytest.raises(ValueError, match="rho_crit"):
         compute_eos(rho, None, 3, rho_crit=-1.0)
+
+
+@pytest.mark.parametrize("eos_id", [0, 1, 2, 3])
+def test_eos_at_a_subset_equals_the_full_pass_and_leaves_the_rest(eos_id):
+    # individual time steps evaluate P, c_s only where an active particle's pairs read them
+    rng = np.random.default_rng(3)
+    rho = np.exp(rng.uniform(-20.0, 3.0, 500))
+    u = rng.uniform(0.0, 2.0, 500)
+    args = (eos_id, 2.0, 1.4, 0.3, 1e-4)
+    P, cs = compute_eos(rho, u, *args)
+    idx = np.flatnonzero(rng.random(500) < 0.3)
+    P2, cs2 = np.full(500, -7.0), np.full(500, -7.0)
+    compute_eos_at(idx, rho, u, *args, P2, cs2)
+    assert np.array_equal(P2[idx], P[idx]) and np.array_equal(cs2[idx], cs[idx])
+    rest = np.setdiff1d(np.arange(500), idx)
+    assert np.all(P2[rest] == -7.0) and np.all(cs2[rest] == -7.0)

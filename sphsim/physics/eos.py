@@ -35,26 +35,32 @@ def eos_id(name) -> int:
                      f"{', '.join(EOS_TYPES)}")
 
 
+@njit(cache=True, inline="always")
+def _eos_one(r, ui, eos_id, K, gamma, cs0, rho_crit):
+    """(P, c_s) of one particle (the equations in the module docstring)."""
+    if eos_id == 0:
+        return cs0 * cs0 * r, cs0
+    elif eos_id == 1:
+        p = K * r ** gamma
+        return p, (math.sqrt(gamma * p / r) if r > 0.0 else 0.0)
+    elif eos_id == 2:
+        return (gamma - 1.0) * r * ui, (math.sqrt(gamma * (gamma - 1.0) * ui) if ui > 0.0 else 0.0)
+    x = (r / rho_crit) ** (gamma - 1.0)
+    return cs0 * cs0 * r * (1.0 + x), cs0 * math.sqrt(1.0 + gamma * x)
+
+
 @njit(parallel=True, cache=True)
 def _eos(rho, u, eos_id, K, gamma, cs0, rho_crit, P, cs):
     n = rho.shape[0]
     for i in prange(n):
-        r = rho[i]
-        if eos_id == 0:
-            P[i] = cs0 * cs0 * r
-            cs[i] = cs0
-        elif eos_id == 1:
-            p = K * r ** gamma
-            P[i] = p
-            cs[i] = math.sqrt(gamma * p / r) if r > 0.0 else 0.0
-        elif eos_id == 2:
-            ui = u[i]
-            P[i] = (gamma - 1.0) * r * ui
-            cs[i] = math.sqrt(gamma * (gamma - 1.0) * ui) if ui > 0.0 else 0.0
-        else:
-            x = (r / rho_crit) ** (gamma - 1.0)
-            P[i] = cs0 * cs0 * r * (1.0 + x)
-            cs[i] = cs0 * math.sqrt(1.0 + gamma * x)
+        P[i], cs[i] = _eos_one(rho[i], u[i], eos_id, K, gamma, cs0, rho_crit)
+
+
+@njit(cache=True)
+def _eos_at(idx, rho, u, eos_id, K, gamma, cs0, rho_crit, P, cs):
+    for k in range(idx.shape[0]):
+        i = idx[k]
+        P[i], cs[i] = _eos_one(rho[i], u[i], eos_id, K, gamma, cs0, rho_crit)
 
 
 def _check(eos_id, K, gamma, cs0, rho_crit):
@@ -81,6 +87,18 @@ def compute_eos(rho, u, eos_id, K=1.0, gamma=5.0 / 3.0, cs0=1.0, rho_crit=1.0):
     with one_thread(rho.shape[0] < SMALL_ELEMENTWISE):   # 3000 particles: 59 us on 2 threads, 46 on one
         _eos(rho, u, eos_id, float(K), float(gamma), float(cs0), float(rho_crit), P, cs)
     return P, cs
+
+
+def compute_eos_at(idx, rho, u, eos_id, K, gamma, cs0, rho_crit, P, cs) -> None:
+    """``compute_eos`` for the particles ``idx`` only, written into ``P`` and ``cs`` in
+    place (the same values per particle; individual time steps: only the active particles
+    and their neighbours need them)."""
+    eos_id = int(eos_id)
+    _check(eos_id, K, gamma, cs0, rho_crit)
+    rho = np.ascontiguousarray(rho, dtype=np.float64)
+    u = np.zeros_like(rho) if u is None else np.ascontiguousarray(u, dtype=np.float64)
+    _eos_at(np.ascontiguousarray(idx, dtype=np.int64), rho, u, eos_id, float(K), float(gamma),
+            float(cs0), float(rho_crit), P, cs)
 
 
 def thermal_energy_u(rho, u, eos_id, K=1.0, gamma=5.0 / 3.0, cs0=1.0, rho_crit=1.0):
