@@ -1146,11 +1146,24 @@ _EST = {"gather": 128.0, "sym": 96.0, "within": 80.0, "sym_density": 96.0}
 
 
 def query_slack(tree: Tree, qpos, boxa) -> float:
-    """Absolute slack added to walk radii (covers round-off of the box gaps)."""
-    m = qpos.shape[0]
-    scale = max(float(np.abs(tree.bmin[0]).max()), float(np.abs(tree.bmax[0]).max()),
-                float(np.abs(qpos).max()) if m else 0.0, float(boxa.max()))
-    return 1e-12 * scale
+    """Absolute slack added to walk radii (covers round-off of the box gaps): 1e-12 times
+    the largest |coordinate| of the root box and the queries, or the largest period."""
+    return 1e-12 * _abs_scale(tree.bmin[0], tree.bmax[0], qpos, boxa)
+
+
+@njit(cache=True)
+def _abs_scale(lo, hi, qpos, boxa):
+    """max(|lo|, |hi|, |qpos|, boxa) over all entries (one pass; 4 numpy reductions took
+    ~10 us at the few queries of an individual-step substep)."""
+    s = 0.0
+    for k in range(lo.shape[0]):
+        s = max(s, abs(lo[k]), abs(hi[k]))
+    for i in range(qpos.shape[0]):
+        for k in range(qpos.shape[1]):
+            s = max(s, abs(qpos[i, k]))
+    for k in range(boxa.shape[0]):
+        s = max(s, boxa[k])
+    return s
 
 
 def run_waves(wave, ngroups, m, nrows, kind):
