@@ -23,34 +23,53 @@ from numba import njit, prange
 from sphsim.physics.parallel import SMALL_ELEMENTWISE, one_thread
 
 
+@njit(cache=True, inline="always")
+def _dt_one(i, h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic, use_grav):
+    dt = np.inf
+    if use_hydro:
+        hh = 0.5 * h[i]
+        if vsig[i] > 0.0:
+            dt = min(dt, courant * hh / vsig[i])
+        L = max(hh, 1e-300)
+        if use_grav and 2.8 * soft[i] < L:
+            L = 2.8 * soft[i]
+    else:
+        L = soft[i]
+    a2 = acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2]
+    if a2 > 0.0:
+        dt = min(dt, np.sqrt(eta * L / np.sqrt(a2)))
+    if adiabatic and dudt[i] < 0.0 and u[i] > 0.0:
+        dt = min(dt, 0.3 * u[i] / (-dudt[i]))
+    return dt
+
+
 @njit(cache=True, parallel=True)
 def _particle_dt(h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic, use_grav):
     n = h.shape[0]
     out = np.empty(n)
     for i in prange(n):
-        dt = np.inf
-        if use_hydro:
-            hh = 0.5 * h[i]
-            if vsig[i] > 0.0:
-                dt = min(dt, courant * hh / vsig[i])
-            L = max(hh, 1e-300)
-            if use_grav and 2.8 * soft[i] < L:
-                L = 2.8 * soft[i]
-        else:
-            L = soft[i]
-        a2 = acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2]
-        if a2 > 0.0:
-            dt = min(dt, np.sqrt(eta * L / np.sqrt(a2)))
-        if adiabatic and dudt[i] < 0.0 and u[i] > 0.0:
-            dt = min(dt, 0.3 * u[i] / (-dudt[i]))
-        out[i] = dt
+        out[i] = _dt_one(i, h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic, use_grav)
     return out
 
 
-def particle_timesteps(gas, courant, eta, soft, use_hydro, adiabatic, use_grav=False):
-    """Per-particle step from the Courant, acceleration and energy criteria (array of length N).
+@njit(cache=True)
+def _particle_dt_at(idx, h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic, use_grav):
+    out = np.empty(idx.shape[0])
+    for k in range(idx.shape[0]):
+        out[k] = _dt_one(idx[k], h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic,
+                         use_grav)
+    return out
+
+
+def particle_timesteps(gas, courant, eta, soft, use_hydro, adiabatic, use_grav=False, index=None):
+    """Per-particle step from the Courant, acceleration and energy criteria (array of length N,
+    or of the particles ``index`` only: the same values).
 
     ``soft``: Plummer-equivalent softening per particle (used when ``use_grav`` or no hydro)."""
+    if index is not None:
+        return _particle_dt_at(np.ascontiguousarray(index, dtype=np.int64), gas.h, gas.vsig, gas.acc, gas.u,
+                               gas.dudt, soft, float(courant), float(eta), bool(use_hydro), bool(adiabatic),
+                               bool(use_grav))
     with one_thread(gas.h.shape[0] < SMALL_ELEMENTWISE):
         return _particle_dt(gas.h, gas.vsig, gas.acc, gas.u, gas.dudt, soft, float(courant), float(eta),
                             bool(use_hydro), bool(adiabatic), bool(use_grav))
@@ -140,6 +159,50 @@ def rungs_for(dts, block_dt, max_rung, min_rung=0):
     too_long = (block_dt / (2.0 ** r) > dts * (1 + 1e-12)) & (r < max_rung)
     r[too_long] += 1
     return r
+
+
+@njit(cache=True)
+def settle_rungs(rnew, rung, idx, now, R):
+    """rung[idx] = rnew, except that a longer step than the current one (rnew < rung) must
+    start on a multiple of its own length 2^(R - r): such a rung is raised until it does
+    (at the latest back to the current rung).  In place."""
+    for k in range(idx.shape[0]):
+        i = idx[k]
+        r = rnew[k]
+        while r < rung[i] and now % (np.int64(1) << (R - r)) != 0:
+            r += 1
+        rung[i] = r
+
+
+@njit(cache=True)
+def _open_steps(idx, rung, length, dts, tau, R, vel, acc, u, dudt, with_u, ndim, frac):
+    """New step lengths of the particles idx from their rungs, the fraction of its own
+    criterion step each covers (min(L tau / dt, 1); 1 without a finite criterion), and
+    their opening half kicks v += (L tau / 2) a (and u += (L tau / 2) du/dt)."""
+    for k in range(idx.shape[0]):
+        i = idx[k]
+        L = np.int64(1) << (R - rung[i])
+        length[i] = L
+        d = dts[k]
+        if np.isfinite(d) and d > 0.0:
+            frac[k] = min((L * tau) / d, 1.0)
+        else:
+            frac[k] = 1.0
+        op = 0.5 * L * tau
+        for a in range(ndim):
+            vel[i, a] += op * acc[i, a]
+        if with_u:
+            u[i] += op * dudt[i]
+
+
+def open_steps(idx, rung, length, dts, tau, R, vel, acc, u, dudt, with_u, ndim) -> float:
+    """``_open_steps`` for the active particles idx (``dts``: their criterion steps); returns
+    their contribution to the criterion bound (sum of the covered fractions, numpy's
+    pairwise sum as in ``simulation._bound_sum``)."""
+    frac = np.empty(idx.shape[0])
+    _open_steps(np.ascontiguousarray(idx, dtype=np.int64), rung, length, dts, float(tau), np.int64(R), vel,
+                acc, u, dudt, bool(with_u), int(ndim), frac)
+    return float(np.sum(frac))
 
 
 @njit(cache=True, parallel=True)

@@ -442,28 +442,20 @@ class Simulation:
                             rung, length, tbeg, active = rung[keep], length[keep], tbeg[keep], active[keep]
                     idx = np.flatnonzero(active)
                     soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-                    dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
-                                                   self.forces.gravity)
-                    rnew = integrate.rungs_for(dts[idx], block_dt, R, int(ic["min_rung"]))
+                    dts_a = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro,
+                                                         self.adiabatic, self.forces.gravity, index=idx)
+                    rnew = integrate.rungs_for(dts_a, block_dt, R, int(ic["min_rung"]))
                     # a longer step must start on a multiple of its own length
-                    for _ in range(R + 1):
-                        bad = (rnew < rung[idx]) & (nxt % np.left_shift(np.int64(1), R - rnew) != 0)
-                        if not bad.any():
-                            break
-                        rnew[bad] += 1
-                    rung[idx] = rnew
+                    integrate.settle_rungs(rnew, rung, idx, np.int64(nxt), np.int64(R))
                     lists = self._neighbour_lists(idx)
                     rung = self._limit(rung, idx, lists)
-                    length[idx] = np.left_shift(np.int64(1), (R - rung[idx]))
-                    bound += _bound_sum(length[idx] * tau, dts[idx])
+                    # new lengths, the bound's share and the opening half kicks of the active
+                    # particles (before the wake-up, which changes only inactive ones)
+                    bound += integrate.open_steps(idx, rung, length, dts_a, tau, R, g.vel, g.acc, g.u,
+                                                  g.dudt, hyd_u, nd)
                     if ic["wakeup"] and lists is not None:
                         self.woken += integrate.wake_up(rung, length, tbeg, idx, active, lists, nxt, R, tau,
                                                         g.vel, g.acc, g.u if hyd_u else None, g.dudt, nd)
-                    op = np.zeros(g.n)
-                    op[idx] = 0.5 * length[idx] * tau
-                    integrate.kick_active(g.vel, g.acc, op, active, nd)
-                    if hyd_u:
-                        g.u[idx] += op[idx] * g.dudt[idx]
                     if self.sinks.n:
                         ssteps = integrate.sink_timesteps(self.sinks, ic["eta_accel"])
                         sink_len = int(1 << (R - int(integrate.rungs_for(np.array([ssteps.min()]), block_dt, R)[0])))

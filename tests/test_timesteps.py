@@ -269,3 +269,59 @@ def test_predicted_values_and_wake_need_equal_the_numpy_expressions():
     need = np.full(n, -1, dtype=np.int64)
     np.maximum.at(need, idx, np.repeat(rung[query] - 2, cnt))
     assert np.array_equal(integrate._wake_need(rung, query, offs, idx, 2, n), need)
+
+
+def test_substep_rung_update_matches_the_array_expressions():
+    # settle_rungs / open_steps replace numpy expressions of the substep loop: same values
+    rng = np.random.default_rng(11)
+    R, n, now = 8, 400, 96
+    rung = rng.integers(0, R + 1, n).astype(np.int64)
+    idx = np.flatnonzero(rng.random(n) < 0.4)
+    rnew = rng.integers(0, R + 1, idx.size).astype(np.int64)
+    ref = rnew.copy()
+    for _ in range(R + 1):   # the former loop: raise a longer step until it is aligned
+        bad = (ref < rung[idx]) & (now % np.left_shift(np.int64(1), R - ref) != 0)
+        if not bad.any():
+            break
+        ref[bad] += 1
+    got = rung.copy()
+    integrate.settle_rungs(rnew, got, idx, np.int64(now), np.int64(R))
+    assert np.array_equal(got[idx], ref)
+    assert np.array_equal(np.delete(got, idx), np.delete(rung, idx))
+    assert np.any(ref != rnew)   # the alignment rule did act on this draw
+    tau = 1.0 / (1 << R)
+    dts = rng.uniform(0.0, 0.1, idx.size)
+    dts[:3] = [np.inf, 0.0, np.nan]
+    vel, acc = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    u, dudt = rng.uniform(1, 2, n), rng.normal(size=n)
+    length = np.zeros(n, dtype=np.int64)
+    v2, u2 = vel.copy(), u.copy()
+    share = integrate.open_steps(idx, got, length, dts, tau, R, v2, acc, u2, dudt, True, 3)
+    L = np.left_shift(np.int64(1), R - got[idx])
+    assert np.array_equal(length[idx], L)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(np.isfinite(dts) & (dts > 0), (L * tau) / dts, 1.0)
+    assert share == float(np.sum(np.minimum(f, 1.0)))
+    op = np.zeros(n)
+    op[idx] = 0.5 * L * tau
+    vel[idx] += op[idx, None] * acc[idx]
+    u[idx] += op[idx] * dudt[idx]
+    assert np.array_equal(v2, vel) and np.array_equal(u2, u)
+
+
+@pytest.mark.parametrize("hydro,adiabatic,grav", [(True, True, True), (True, False, False), (False, False, True)])
+def test_step_criteria_of_a_subset_equal_the_full_pass(hydro, adiabatic, grav):
+    from sphsim.state import ParticleState
+    rng = np.random.default_rng(5)
+    n = 300
+    g = ParticleState.empty(n)
+    g.h[:] = rng.uniform(0.01, 0.1, n)
+    g.vsig[:] = rng.uniform(0.0, 2.0, n)
+    g.acc[:] = rng.normal(size=(n, 3))
+    g.u[:] = rng.uniform(0.5, 1.0, n)
+    g.dudt[:] = rng.normal(size=n)
+    soft = rng.uniform(0.001, 0.05, n)
+    full = integrate.particle_timesteps(g, 0.3, 0.05, soft, hydro, adiabatic, grav)
+    idx = np.flatnonzero(rng.random(n) < 0.3)
+    sub = integrate.particle_timesteps(g, 0.3, 0.05, soft, hydro, adiabatic, grav, index=idx)
+    assert np.array_equal(sub, full[idx]) and np.all(np.isfinite(sub))
