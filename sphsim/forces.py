@@ -343,10 +343,8 @@ class ForceCalculator:
         # ``compute`` only rebinds the arrays it fills, so the scratch state shares the rest
         scratch = ParticleState(**{f: getattr(gas, f) for f in ParticleState.ARRAYS})
         if since is not None and self.hydro and gas.n:
-            ina = ~active
             x = np.clip(gas.divv * since, -1.0, 1.0)
-            scratch.rho = gas.rho.copy()
-            scratch.rho[ina] = gas.rho[ina] * np.exp(-x[ina])
+            scratch.rho = np.where(active, gas.rho, gas.rho * np.exp(-x))
             scratch.h = gas.h * np.exp(x / self.ndim)
         self._gactive = active
         try:

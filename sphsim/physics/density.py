@@ -41,7 +41,7 @@ import numpy as np
 from numba import njit, prange
 
 from .kernels import kernel_dshape, kernel_norm, kernel_shape, eta_for, min_neighbours
-from .tree import group_box, group_walk, sort_candidates, wave_next
+from .tree import group_box, group_walk, neighbours_gather, sort_candidates, wave_next
 
 ST_DONE = 0
 ST_MORE = 1   # root lies beyond the candidate radius: re-gather
@@ -601,11 +601,9 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
             f"physics.hydro.n_neighbours = {n_neighbours} is too small for this kernel in {ndim}D: "
             f"the self contribution alone exceeds the target density; use more than "
             f"{math.ceil(min_neighbours(ndim, kid))} (or smoothing: fixed)")
-    H = np.array(np.broadcast_to(np.asarray(h, dtype=np.float64), (n,)), dtype=np.float64)
-    rho = (np.zeros(n) if rho is None
-           else np.array(np.broadcast_to(np.asarray(rho, dtype=np.float64), (n,)), dtype=np.float64))
-    omega = (np.ones(n) if omega is None
-             else np.array(np.broadcast_to(np.asarray(omega, dtype=np.float64), (n,)), dtype=np.float64))
+    H = _copy_n(h, n)
+    rho = np.zeros(n) if rho is None else _copy_n(rho, n)
+    omega = np.ones(n) if omega is None else _copy_n(omega, n)
     nneigh = np.zeros(n, dtype=np.int64)
     if active is not None:
         am = np.asarray(active)
@@ -620,23 +618,23 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
         return H, rho, omega, nneigh
     fused = gather is None
     if gather is None:
-        from .tree import neighbours_gather as _ng
-
         def gather(pos_, q_, r_, b_):
-            return _ng(tree, pos_, q_, r_, b_)
+            return neighbours_gather(tree, pos_, q_, r_, b_)
         if tree.n != n:
             raise ValueError("pos does not match the tree (rebuild the tree after moving particles)")
     hmax = (float(h_max) if h_max is not None
             else default_hmax(pos, ndim, boxa, (tree.bmin[0], tree.bmax[0]) if fused else None))
     per = [boxa[k] for k in range(ndim) if boxa[k] > 0.0]
     periodic_cap = h_max is None and len(per) > 0 and hmax == 0.5 * min(per)
-    bad = ~(H > 0.0) | ~np.isfinite(H)
-    if np.any(bad):
+    good = _all_positive_finite(H)   # the usual case: one compiled pass, no masks
+    if not good:
+        bad = ~(H > 0.0) | ~np.isfinite(H)
         g = initial_guess(pos, mass, ndim, boxa, eta)
         H[bad] = g[bad]
     if not hmax > 0.0:
         hmax = float(np.max(H)) if np.max(H) > 0.0 else 1.0
-    H[~(H > 0.0)] = hmax
+    if not good:
+        H[~(H > 0.0)] = hmax
     np.minimum(H, hmax, out=H)
     if not adaptive:
         hmax = np.inf
@@ -645,10 +643,7 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
     sx2 = None
     if extra_out is not None and lists_out is not None and active_idx.shape[0] < n and fused:
         # the one-sided inactive neighbours need the tree's h to be the inactive input h
-        ina = ~am[tree.order]
-        hs = H_in[tree.order]
-        if np.array_equal(tree.sh[ina], hs[ina]):
-            sx2 = np.where(ina, hs * hs, -1.0)
+        sx2 = _inactive_sx2(tree.sh, H_in, tree.order, am)
     extra = None
     for _round in range(max(int(max_iter), 1)):
         rs = np.minimum(H[active] * sf, hmax) if adaptive else H[active].copy()
@@ -679,8 +674,41 @@ def compute_density(tree, pos, mass, h, ndim, kid, n_neighbours, box, adaptive=T
         active = active[more]
         if active.shape[0] == 0:
             break
-    if active_idx.shape[0] < n:
-        keep = np.ones(n, dtype=np.bool_)
-        keep[active_idx] = False
-        H[keep] = H_in[keep]
+    if active_idx.shape[0] < n:   # the inactive entries as given
+        H_in[active_idx] = H[active_idx]
+        H = H_in
     return H, rho, omega, nneigh
+
+
+def _copy_n(a, n):
+    """A float64 copy of ``a`` broadcast to length n."""
+    if isinstance(a, np.ndarray) and a.dtype == np.float64 and a.shape == (n,):
+        return a.copy()
+    return np.array(np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)), dtype=np.float64)
+
+
+@njit(cache=True)
+def _all_positive_finite(H):
+    for i in range(H.shape[0]):
+        if not (H[i] > 0.0 and np.isfinite(H[i])):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _inactive_sx2(sh, H_in, order, am):
+    """Per tree slot H_j^2 of the inactive particles (-1 for active ones), or None unless
+    the tree's h equals the input h at every inactive slot (the one-sided search reads the
+    tree's node maxima of h)."""
+    n = order.shape[0]
+    out = np.empty(n)
+    for k in range(n):
+        i = order[k]
+        if am[i]:
+            out[k] = -1.0
+        else:
+            hk = H_in[i]
+            if sh[k] != hk:
+                return None
+            out[k] = hk * hk
+    return out
