@@ -202,16 +202,18 @@ class ForceCalculator:
             e = self.ecfg
             from sphsim.physics import eos
             t0 = _t.perf_counter()
+            read = None
             if act is not None and cand and xtra and 4 * self.candidates[0].shape[0] < n:
-                # a small active subset: P, c_s of the particles its pairs read (the active
-                # ones, their gather rows, their one-sided inactive neighbours); the rest are
-                # never read and not merged back
+                # a small active subset: P, c_s (and hydro's packed inputs) of the particles
+                # its pairs read (the active ones, their gather rows, their one-sided inactive
+                # neighbours); the rest are never read and not merged back
                 need = np.zeros(n, dtype=np.bool_)
                 need[self.candidates[0]] = True
                 need[cand[0][1]] = True
                 need[xtra[0][1]] = True
+                read = np.flatnonzero(need)
                 P, cs = gas.P.copy(), gas.cs.copy()
-                eos.compute_eos_at(np.flatnonzero(need), gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"],
+                eos.compute_eos_at(read, gas.rho, u, self.eos_id, e["K"], e["gamma"], e["cs"],
                                    e["rho_crit"], P, cs)
                 gas.P, gas.cs = P, cs
             else:
@@ -228,6 +230,8 @@ class ForceCalculator:
                     eo, en = T.symmetric_active_rows(cand[0], xtra[0], self.candidates[0], gas.pos,
                                                      gas.h, self.box)
                     rows["active_rows"] = (cand[0][0], cand[0][1], eo, en)
+                    if read is not None:
+                        rows["rows_read"] = read
             a_h, dudt, vsig, divv, curlv = hydro.hydro_forces(
                 tree, gas.pos, vel, gas.mass, gas.h, gas.rho, gas.P, gas.cs, gas.omega, gas.alpha,
                 self.ndim, self.kid, self.box, visc_form=0 if v["form"] == "signal" else 1, beta=float(v["beta"]),

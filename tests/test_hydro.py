@@ -453,9 +453,56 @@ def test_active_rows_from_the_density_solve_equal_the_symmetric_rows(ndim, box, 
     assert np.allclose(new[1], ref[1], rtol=0, atol=1e-12 * np.abs(ref[1]).max())
     assert np.array_equal(new[2], ref[2])
     assert np.allclose(new[3], ref[3], rtol=1e-12, atol=1e-12 * np.abs(ref[3]).max())
+    # only the rows the pairs read packed (the engine's small subsets): bitwise the same
+    read = np.zeros(n, dtype=bool)
+    read[ai] = True
+    read[gi] = True
+    read[extra[0][1]] = True
+    sub = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, ndim, 0, box,
+                       active_rows=(go, gi, eo, en), rows_read=np.flatnonzero(read), **kw)
+    for a, b in zip(sub, new):
+        assert np.array_equal(a, b)
     # the generic loops (alpha/beta viscosity) take the rows merged
     kw["visc_form"] = 1
     ref = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, ndim, 0, box, **kw)
     new = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, ndim, 0, box,
                        active_rows=(go, gi, eo, en), **kw)
     assert np.allclose(new[0], ref[0], rtol=0, atol=1e-12 * np.abs(ref[0]).max())
+
+
+def test_packing_only_the_rows_read_leaves_a_compact_subset_bitwise_the_same():
+    """Individual steps, a few active particles together: hydro packs the inputs of only the
+    particles their pairs read (``rows_read``); the unread rows stay unset and no output
+    changes."""
+    from sphsim.physics.density import compute_density as cd
+    from sphsim.physics.tree import symmetric_active_rows
+    box = np.zeros(3)
+    rng = np.random.default_rng(4)
+    pos, vel, mass, u = random_gas(2000, 3, box, 22)
+    n = len(mass)
+    tree, h, rho, om, P, cs = setup(pos, mass, 3, box, 40, u=u)
+    act = np.zeros(n, dtype=bool)
+    act[np.argsort(np.sum((pos - pos[0]) ** 2, axis=1))[:25]] = True
+    tree = build_tree(pos, mass, 3, hsml=h)
+    lists, extra = [], []
+    h2, rho2, om2, _ = cd(tree, pos, mass, h, 3, 0, 40, box, active=act, rho=rho, omega=om,
+                          lists_out=lists, extra_out=extra)
+    ai = np.flatnonzero(act)
+    eo, en = symmetric_active_rows(lists[0], extra[0], ai, pos, h2, box)
+    go, gi = lists[0]
+    P2, cs2 = compute_eos(rho2, u, 2, gamma=5 / 3)
+    alpha = rng.uniform(0.1, 1.0, n)
+    prev = (rng.normal(size=n), np.abs(rng.normal(size=n)))
+    kw = dict(visc_form=0, beta=2.0, balsara=True, active=act, balsara_prev=prev,
+              active_rows=(go, gi, eo, en))
+    full = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, 3, 0, box, **kw)
+    read = np.zeros(n, dtype=bool)
+    read[ai] = True
+    read[gi] = True
+    read[extra[0][1]] = True
+    assert read.sum() < n // 4   # most rows are not read
+    sub = hydro_forces(tree, pos, vel, mass, h2, rho2, P2, cs2, om2, alpha, 3, 0, box,
+                       rows_read=np.flatnonzero(read), **kw)
+    for a, b in zip(sub, full):
+        assert np.array_equal(a, b)
+    assert np.abs(full[0][ai]).max() > 0

@@ -238,6 +238,32 @@ def _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal):
     return pk
 
 
+@njit(cache=True, error_model="numpy")
+def _pack_at(rows, pos, vel, invh, fac_r, cs, P, omega, rho, mass, alpha):
+    """``_pack`` for the particles ``rows`` only (fac_r: their kernel factors), with
+    A = P / (omega rho^2) and B = 1 / (omega rho) evaluated as the full call's numpy
+    expressions do; the other rows are left unset, and fbal (column 13) is 1."""
+    n = pos.shape[0]
+    pk = np.empty((n, 14))
+    for k in range(rows.shape[0]):
+        i = rows[k]
+        pk[i, 0] = pos[i, 0]
+        pk[i, 1] = pos[i, 1]
+        pk[i, 2] = pos[i, 2]
+        pk[i, 3] = vel[i, 0]
+        pk[i, 4] = vel[i, 1]
+        pk[i, 5] = vel[i, 2]
+        pk[i, 6] = invh[i]
+        pk[i, 7] = fac_r[k]
+        pk[i, 8] = cs[i]
+        pk[i, 9] = P[i] / (omega[i] * rho[i] * rho[i])
+        pk[i, 10] = 1.0 / (omega[i] * rho[i])
+        pk[i, 11] = mass[i]
+        pk[i, 12] = alpha[i]
+        pk[i, 13] = 1.0
+    return pk
+
+
 @njit(cache=True, inline="always")
 def _chunk_rows(targets, offs, eoffs, c, nch):
     """Targets a0..a1-1 of chunk c of nch and the longest row (+ extra row) among them."""
@@ -520,7 +546,7 @@ def _active_index(active, n, name="active"):
 def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, box,
                  visc_form=0, beta=2.0, balsara=True, conductivity=0.0, u=None,
                  neighbours=None, active=None, balsara_prev=None, gather_rows=None,
-                 active_rows=None):
+                 active_rows=None, rows_read=None):
     """Hydrodynamic accelerations and du/dt (see module docstring).
 
     Returns ``(acc (N,3), dudt (N,), vsig (N,), divv (N,), curlv (N,))``.
@@ -558,6 +584,11 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     followed by its extra row (``tree.symmetric_active_rows``), together the symmetric
     row's set; div v / curl v run over the gather rows, the forces over both (results
     equal to those of the symmetric rows to round-off).
+
+    ``rows_read`` (with ``active_rows`` and ``balsara_prev``; individual time steps, small
+    active subsets): the indices of every particle the pair loops read (the active ones and
+    every entry of their rows). Only these particles' packed inputs are prepared (the rest
+    of the N rows are never read); the results are the same.
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     vel = np.ascontiguousarray(vel, dtype=np.float64)
@@ -614,17 +645,24 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     offs = np.asarray(offs, dtype=np.int64)
     nbr = np.asarray(nbr, dtype=np.int64)
     invh = 1.0 / h
-    fac = kernel_norm(int(ndim), int(kid)) * invh ** (int(ndim) + 1)
     divv = np.zeros(n)
     curlv = np.zeros(n)
     fbal = np.ones(n)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        A = P / (omega * rho * rho)
-        B = 1.0 / (omega * rho)
     pk = None
-    if packed:
-        with one_thread(n < SMALL_ELEMENTWISE):   # 3000 rows: 51 us on 2 threads, 33 us on one
-            pk = _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal)
+    subset = (rows_read is not None and packed and act is not None and active_rows is not None
+              and balsara and balsara_prev is not None)
+    if subset:   # the rows the pair loops read (same values as the full pack)
+        rr = np.ascontiguousarray(rows_read, dtype=np.int64)
+        fac_r = kernel_norm(int(ndim), int(kid)) * invh[rr] ** (int(ndim) + 1)
+        pk = _pack_at(rr, pos, vel, invh, fac_r, cs, P, omega, rho, mass, alpha)
+    else:
+        fac = kernel_norm(int(ndim), int(kid)) * invh ** (int(ndim) + 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            A = P / (omega * rho * rho)
+            B = 1.0 / (omega * rho)
+        if packed:
+            with one_thread(n < SMALL_ELEMENTWISE):   # 3000 rows: 51 us on 2 threads, 33 us on one
+                pk = _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal)
     flags = np.empty(nbr.shape[0] if gather_rows is not None else 0, dtype=np.uint8)
     nflag = np.zeros(n if gather_rows is not None else 0, dtype=np.int64)
     none8 = np.empty(0, dtype=np.uint8)
