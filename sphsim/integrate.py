@@ -151,14 +151,26 @@ def kick_active(vel, acc, dt, active, ndim):
 
 def rungs_for(dts, block_dt, max_rung, min_rung=0):
     """Smallest rung r with block_dt / 2^r <= dt_i (power-of-two hierarchy; Springel 2005, sec. 5)."""
+    dts = np.ascontiguousarray(dts, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.ceil(np.log2(block_dt / dts))
-    r = np.where(np.isfinite(r), r, 0.0)
-    r = np.clip(r, min_rung, max_rung).astype(np.int64)
-    # guard against rounding in log2
-    too_long = (block_dt / (2.0 ** r) > dts * (1 + 1e-12)) & (r < max_rung)
-    r[too_long] += 1
-    return r
+    return _finish_rungs(r, dts, float(block_dt), float(min_rung), float(max_rung))
+
+
+@njit(cache=True)
+def _finish_rungs(r, dts, block_dt, lo, hi):
+    """The rest of ``rungs_for`` in one pass: a non-finite r becomes 0, r is clipped to
+    [lo, hi], and raised by one where rounding in log2 left the step too long (the numpy
+    expressions it replaces, element by element: 2^r is exact, so the values are the same)."""
+    out = np.empty(r.shape[0], dtype=np.int64)
+    for i in range(r.shape[0]):
+        x = r[i] if np.isfinite(r[i]) else 0.0
+        x = min(max(x, lo), hi)
+        k = np.int64(x)
+        if block_dt / (2.0 ** k) > dts[i] * (1 + 1e-12) and k < hi:
+            k += 1
+        out[i] = k
+    return out
 
 
 @njit(cache=True)
@@ -271,7 +283,9 @@ def predict_inactive(vel, acc, u, dudt, active, tbeg, length, now, tau, with_u):
 
 
 @njit(cache=True)
-def _wake_need(rung, query, offs, idx, max_jump, n):
+def _wake_need(rung, query, offs, idx, max_jump, active):
+    """need_j (see ``wake_up``) and the inactive j with need_j > rung_j, ascending."""
+    n = rung.shape[0]
     need = np.full(n, -1, dtype=np.int64)
     for k in range(query.shape[0]):
         r = rung[query[k]] - max_jump
@@ -279,7 +293,13 @@ def _wake_need(rung, query, offs, idx, max_jump, n):
             j = idx[p]
             if r > need[j]:
                 need[j] = r
-    return need
+    cand = np.empty(n, dtype=np.int64)
+    m = 0
+    for j in range(n):
+        if not active[j] and need[j] > rung[j]:
+            cand[m] = j
+            m += 1
+    return need, cand[:m]
 
 
 def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, dudt, ndim,
@@ -304,10 +324,9 @@ def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, 
     if idx.shape[0] == 0:
         return 0
     # need_j = max over the query rows holding j of rung_i - max_jump (order independent)
-    need = _wake_need(np.ascontiguousarray(rung, dtype=np.int64), np.ascontiguousarray(query, dtype=np.int64),
-                      np.ascontiguousarray(offs, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64),
-                      np.int64(max_jump), rung.shape[0])
-    cand = np.flatnonzero(~active & (need > rung))
+    need, cand = _wake_need(np.ascontiguousarray(rung, dtype=np.int64), np.ascontiguousarray(query, dtype=np.int64),
+                            np.ascontiguousarray(offs, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64),
+                            np.int64(max_jump), np.ascontiguousarray(active, dtype=np.bool_))
     if cand.size == 0:
         return 0
     Lt = np.left_shift(np.int64(1), R - need[cand])

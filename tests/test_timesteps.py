@@ -268,7 +268,9 @@ def test_predicted_values_and_wake_need_equal_the_numpy_expressions():
     idx = rng.integers(0, n, offs[-1]).astype(np.int64)
     need = np.full(n, -1, dtype=np.int64)
     np.maximum.at(need, idx, np.repeat(rung[query] - 2, cnt))
-    assert np.array_equal(integrate._wake_need(rung, query, offs, idx, 2, n), need)
+    got, cand = integrate._wake_need(rung, query, offs, idx, 2, active)
+    assert np.array_equal(got, need)
+    assert np.array_equal(cand, np.flatnonzero(~active & (need > rung))) and cand.size > 0
 
 
 def test_substep_rung_update_matches_the_array_expressions():
@@ -325,3 +327,21 @@ def test_step_criteria_of_a_subset_equal_the_full_pass(hydro, adiabatic, grav):
     idx = np.flatnonzero(rng.random(n) < 0.3)
     sub = integrate.particle_timesteps(g, 0.3, 0.05, soft, hydro, adiabatic, grav, index=idx)
     assert np.array_equal(sub, full[idx]) and np.all(np.isfinite(sub))
+
+
+def test_rungs_for_equals_the_array_expression_at_edges():
+    # the compiled finish of rungs_for against the numpy expressions it replaced
+    def ref(dts, block_dt, max_rung, min_rung):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.ceil(np.log2(block_dt / dts))
+        r = np.clip(np.where(np.isfinite(r), r, 0.0), min_rung, max_rung).astype(np.int64)
+        too_long = (block_dt / (2.0 ** r) > dts * (1 + 1e-12)) & (r < max_rung)
+        r[too_long] += 1
+        return r
+    rng = np.random.default_rng(2)
+    for block_dt, R, lo in [(1.0, 10, 0), (0.37, 6, 2), (500.0, 20, 0)]:
+        d = np.exp(rng.uniform(-16.0, 2.0, 2000))
+        d[:6] = [0.0, np.inf, np.nan, block_dt / 2 ** 3, block_dt / 2 ** 3 * (1 + 1e-15), 10 * block_dt]
+        got = integrate.rungs_for(d, block_dt, R, lo)
+        assert np.array_equal(got, ref(d, block_dt, R, lo))
+        assert got.min() >= lo and got.max() <= R
