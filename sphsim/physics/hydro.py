@@ -214,6 +214,25 @@ def _dshape_masked(q, ndim, kid):
     return kernel_dshape(q, ndim, kid) if q < 1.0 else 0.0
 
 
+@njit(cache=True, inline="always")
+def _put_row(pk, i, pos, vel, invh, fac_i, cs, A_i, B_i, mass, alpha, fbal_i):
+    """Row i of the packed pair-loop inputs (see ``_pack``)."""
+    pk[i, 0] = pos[i, 0]
+    pk[i, 1] = pos[i, 1]
+    pk[i, 2] = pos[i, 2]
+    pk[i, 3] = vel[i, 0]
+    pk[i, 4] = vel[i, 1]
+    pk[i, 5] = vel[i, 2]
+    pk[i, 6] = invh[i]
+    pk[i, 7] = fac_i
+    pk[i, 8] = cs[i]
+    pk[i, 9] = A_i
+    pk[i, 10] = B_i
+    pk[i, 11] = mass[i]
+    pk[i, 12] = alpha[i]
+    pk[i, 13] = fbal_i
+
+
 @njit(parallel=True, cache=True)
 def _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal):
     """Per-particle inputs of the pair loop in one row (14 doubles, two cache lines), so a
@@ -221,20 +240,7 @@ def _pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal):
     n = pos.shape[0]
     pk = np.empty((n, 14))
     for i in prange(n):
-        pk[i, 0] = pos[i, 0]
-        pk[i, 1] = pos[i, 1]
-        pk[i, 2] = pos[i, 2]
-        pk[i, 3] = vel[i, 0]
-        pk[i, 4] = vel[i, 1]
-        pk[i, 5] = vel[i, 2]
-        pk[i, 6] = invh[i]
-        pk[i, 7] = fac[i]
-        pk[i, 8] = cs[i]
-        pk[i, 9] = A[i]
-        pk[i, 10] = B[i]
-        pk[i, 11] = mass[i]
-        pk[i, 12] = alpha[i]
-        pk[i, 13] = fbal[i]
+        _put_row(pk, i, pos, vel, invh, fac[i], cs, A[i], B[i], mass, alpha, fbal[i])
     return pk
 
 
@@ -247,20 +253,8 @@ def _pack_at(rows, pos, vel, invh, fac_r, cs, P, omega, rho, mass, alpha):
     pk = np.empty((n, 14))
     for k in range(rows.shape[0]):
         i = rows[k]
-        pk[i, 0] = pos[i, 0]
-        pk[i, 1] = pos[i, 1]
-        pk[i, 2] = pos[i, 2]
-        pk[i, 3] = vel[i, 0]
-        pk[i, 4] = vel[i, 1]
-        pk[i, 5] = vel[i, 2]
-        pk[i, 6] = invh[i]
-        pk[i, 7] = fac_r[k]
-        pk[i, 8] = cs[i]
-        pk[i, 9] = P[i] / (omega[i] * rho[i] * rho[i])
-        pk[i, 10] = 1.0 / (omega[i] * rho[i])
-        pk[i, 11] = mass[i]
-        pk[i, 12] = alpha[i]
-        pk[i, 13] = 1.0
+        _put_row(pk, i, pos, vel, invh, fac_r[k], cs, P[i] / (omega[i] * rho[i] * rho[i]),
+                 1.0 / (omega[i] * rho[i]), mass, alpha, 1.0)
     return pk
 
 
