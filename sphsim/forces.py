@@ -133,7 +133,8 @@ class ForceCalculator:
         return 1.5 * gas.P / np.maximum(gas.rho, 1e-300)
 
     # ------------------------------------------------------------------------------
-    def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None, active=None, since=None) -> None:
+    def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None, active=None, since=None,
+                refit=False) -> None:
         """Fill gas.acc, gas.dudt, gas.pot (+ rho, h, P, cs, omega, vsig, divv) and sinks.acc/pot.
 
         ``vel`` and ``u`` are the predicted velocities and energies at the force time
@@ -141,9 +142,10 @@ class ForceCalculator:
         only the active particles' values are replaced; the others keep their last ones, and
         the gravity walk is done for active targets only; ``since`` (time since each
         particle's last force evaluation) lets the inactive particles' h and rho be predicted
-        (``_compute_active``)."""
+        (``_compute_active``).  ``refit``: an active subset may reuse the last evaluation's
+        tree topology (``_tree_for``)."""
         if active is not None and not np.all(active):
-            self._compute_active(gas, sinks, vel, u, active, since)
+            self._compute_active(gas, sinks, vel, u, active, since, refit)
             return
         import time as _t
         vel = gas.vel if vel is None else vel
@@ -176,8 +178,7 @@ class ForceCalculator:
         if need_tree:
             from sphsim.physics import tree as T
             t0 = _t.perf_counter()
-            tree = T.build_tree(gas.pos, gas.mass, self.ndim, leaf_size=int(self.gcfg["leaf_size"]),
-                                hsml=gas.h if self.hydro else None)
+            tree = self._tree_for(gas, self._grefit)
             self.stats.add("tree", _t.perf_counter() - t0)
             self.calls["tree"] += 1
         if self.hydro:
@@ -281,7 +282,40 @@ class ForceCalculator:
         gas.pot = pot
 
     _gactive = None
+    _grefit = False
     candidates = None
+    _base = None     # (order array, built cell sizes) of the last tree built from scratch
+    REFIT_GROWTH = 2.0
+    """A refit tree is kept while no node's cell has grown beyond this factor (see
+    ``_tree_for``)."""
+    REFIT_FRACTION = 0.5
+    """Active subsets of fewer than this fraction of the particles may refit the tree
+    (protostar 9500 -> 12000 yr segment, 2 threads: 0.25, 0.6 and 1.0 all saved 0.3-0.4 s
+    of ~7 s; a bigger subset's walks pay more for a looser tree than it saves)."""
+
+    def _tree_for(self, gas: ParticleState, refit: bool):
+        """The tree of this evaluation.  Built from scratch, or, with ``refit`` for a small
+        active subset, the last evaluation's tree refitted to the drifted positions
+        (``tree.refit_tree``: same topology and order, new boxes, moments and cell sizes,
+        ~60 against ~160 us at N = 3000) while the particles are the same and no node's cell
+        has grown beyond ``REFIT_GROWTH`` times its built size.  Neighbour lists do not
+        depend on it; the gravity walk's grouping does (within the multipole error).  The
+        engine asks for it only after the first substep of a block, so a block's forces do
+        not depend on what happened before it (bitwise resume)."""
+        from sphsim.physics import tree as T
+        hs = gas.h if self.hydro else None
+        last, base = self.tree, self._base
+        act = self._gactive
+        if (refit and act is not None and last is not None and base is not None
+                and base[0] is last.order and last.n == gas.n
+                and np.count_nonzero(act) < self.REFIT_FRACTION * gas.n):
+            tree, grow = T.refit_tree(last, gas.pos, gas.mass, hsml=hs, half0=base[1])
+            self.calls["refit"] = self.calls.get("refit", 0) + 1
+            if grow <= self.REFIT_GROWTH:
+                return tree
+        tree = T.build_tree(gas.pos, gas.mass, self.ndim, leaf_size=int(self.gcfg["leaf_size"]), hsml=hs)
+        self._base = (tree.order, tree.half)
+        return tree
 
     def permute_particles(self, order) -> None:
         """The gas was reordered (new particle k = old particle order[k], order = the tree's
@@ -319,6 +353,7 @@ class ForceCalculator:
             from sphsim.physics import tree as T
             self.tree = T.build_tree(gas.pos, gas.mass, self.ndim, leaf_size=int(self.gcfg["leaf_size"]),
                                      hsml=gas.h if self.hydro else None)
+            self._base = (self.tree.order, self.tree.half)
         self._stale = None
         return self.tree
 
@@ -329,7 +364,7 @@ class ForceCalculator:
 
     stored_balsara = True
 
-    def _compute_active(self, gas, sinks, vel, u, active, since=None):
+    def _compute_active(self, gas, sinks, vel, u, active, since=None, refit=False):
         """Forces for the active subset (density, hydro and the gravity walk run for the active
         particles only, against all particles); results are merged into ``gas``.
 
@@ -351,10 +386,12 @@ class ForceCalculator:
             scratch.rho = np.where(active, gas.rho, gas.rho * np.exp(-x))
             scratch.h = gas.h * np.exp(x / self.ndim)
         self._gactive = active
+        self._grefit = bool(refit)
         try:
             self.compute(scratch, sinks, vel=vel, u=u)
         finally:
             self._gactive = None
+            self._grefit = False
         idx = np.flatnonzero(active)
         for name in ("acc", "dudt", "pot", "h", "rho", "omega", "P", "cs", "vsig", "divv", "curlv"):
             a, b = getattr(gas, name), getattr(scratch, name)

@@ -288,8 +288,8 @@ class Simulation:
                                  f"viscosity (physics.viscosity.alpha).")
 
     # ------------------------------------------------------------------ stepping
-    def compute_forces(self, vel=None, u=None, active=None, since=None) -> None:
-        self.forces.compute(self.gas, self.sinks, vel=vel, u=u, active=active, since=since)
+    def compute_forces(self, vel=None, u=None, active=None, since=None, refit=False) -> None:
+        self.forces.compute(self.gas, self.sinks, vel=vel, u=u, active=active, since=since, refit=refit)
 
     def choose_dt(self) -> float:
         ic = self.cfg["integrator"]
@@ -411,8 +411,9 @@ class Simulation:
                 if not hyd_u:
                     upred = g.u
                 self.phase_seconds["integration"] = self.phase_seconds.get("integration", 0.0) + _time.perf_counter() - t1
+                # after the block's first substep a small subset may refit the tree (ForceCalculator._tree_for)
                 self.compute_forces(vel=vpred, u=upred, active=None if active.all() else active,
-                                    since=(nxt - tbeg) * tau if ic["predict"] else None)
+                                    since=(nxt - tbeg) * tau if ic["predict"] else None, refit=nsub > 0)
                 t1 = _time.perf_counter()
                 half = 0.5 * length * tau
                 integrate.kick_active(g.vel, g.acc, half, active, nd)

@@ -345,3 +345,42 @@ def test_rungs_for_equals_the_array_expression_at_edges():
         got = integrate.rungs_for(d, block_dt, R, lo)
         assert np.array_equal(got, ref(d, block_dt, R, lo))
         assert got.min() >= lo and got.max() <= R
+
+
+def test_small_subsets_refit_the_tree_within_a_block_only(tmp_path, monkeypatch):
+    """After a block's first substep, active subsets below ForceCalculator.REFIT_FRACTION
+    refit the last tree instead of rebuilding it (tree.refit_tree); the Evrard collapse with
+    block steps then keeps its energy conservation (within 20% of the run that always
+    rebuilds, and below 1e-3) and its number of updates (within 2%).  A block never refits
+    a tree from before it: the first force evaluation of every block builds afresh."""
+    from sphsim.config import load_config
+    from sphsim.forces import ForceCalculator
+    from sphsim.simulation import Simulation
+    from tests.conftest import ROOT
+    sets = ["initial_conditions.n_particles=600", "time.t_end=0.6", "output.snapshot_dt=0.3",
+            "integrator.timesteps=individual"]
+    res = {}
+    for name, frac in (("rebuild", 0.0), ("refit", ForceCalculator.REFIT_FRACTION)):
+        monkeypatch.setattr(ForceCalculator, "REFIT_FRACTION", frac)
+        cfg = load_config(f"{ROOT}/configs/evrard.yaml", sets)
+        sim = Simulation(cfg, str(tmp_path / name), progress=False, log_stdout=False)
+        seen = []
+        orig = sim.forces._tree_for
+
+        def spy(gas, refit, orig=orig, sim=sim, seen=seen):
+            tree = orig(gas, refit)
+            seen.append((refit, tree.order is sim.forces._base[0] and tree is not sim.forces.tree
+                         and tree.half is not sim.forces._base[1]))
+            return tree
+        sim.forces._tree_for = spy
+        sim.run()
+        d = read_diagnostics(str(tmp_path / name / "diagnostics.csv"))
+        res[name] = (d["energy_error"][-1], sim.updates, seen)
+    e0, u0, seen0 = res["rebuild"]
+    e1, u1, seen1 = res["refit"]
+    assert not any(r for _, r in seen0)                  # REFIT_FRACTION = 0: never
+    refits = sum(r for _, r in seen1)
+    assert refits > 0.2 * len(seen1), (refits, len(seen1))
+    assert all(asked for asked, r in seen1 if r)          # only where the engine allows it
+    assert e1 < 1e-3 and abs(e1 - e0) < 0.2 * e0, (e0, e1)
+    assert abs(u1 / u0 - 1) < 0.02

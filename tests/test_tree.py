@@ -119,6 +119,83 @@ def test_tree_set_hmax():
         assert t.hmax[nd] == h[t.order[s:s + c]].max()
 
 
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_refit_at_the_same_positions_equals_a_fresh_build(ndim):
+    """Refitting a tree to the positions it was built on gives every array bitwise the same
+    (the refit runs the build's own per-node operations, serially, children first)."""
+    from sphsim.physics.tree import refit_tree
+    pos = _cloud(4000, ndim, 21)
+    rng = np.random.default_rng(22)
+    m, h = rng.uniform(0.5, 1.5, 4000), rng.uniform(0.05, 0.3, 4000)
+    t = build_tree(pos, m, ndim, hsml=h)
+    r, grow = refit_tree(t, pos, m, hsml=h)
+    assert grow == 1.0
+    for f in t._fields:
+        a, b = getattr(t, f), getattr(r, f)
+        assert (np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b), f
+
+
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_refit_after_a_drift_has_exact_moments_queries_and_bounded_gravity_errors(ndim):
+    """After the particles moved (by ~ their spacing, some much further) a refit tree has
+    each node's exact box, mass, centre of mass, quadrupole and hmax over its (unchanged)
+    particle range; its cells hold their boxes and never shrink; neighbour queries give the
+    fresh tree's lists exactly; tree gravity stays within the fresh tree's error level."""
+    from sphsim.physics.tree import refit_tree
+    from sphsim.physics.gravity import gravity_direct, gravity_tree
+    n = 3000
+    pos0 = _cloud(n, ndim, 31)
+    rng = np.random.default_rng(32)
+    m, h = rng.uniform(0.5, 1.5, n), rng.uniform(0.05, 0.3, n)
+    t0 = build_tree(pos0, m, ndim, hsml=h)
+    step = 0.05 * rng.normal(size=(n, 3))
+    step[rng.uniform(size=n) < 0.01] *= 20.0        # a few fast ones leave their cells
+    pos = pos0 + step
+    if ndim == 2:
+        pos[:, 2] = 0.0
+    t, grow = refit_tree(t0, pos, m, hsml=h)
+    assert np.array_equal(t.order, t0.order) and np.array_equal(t.spos, pos[t.order])
+    assert np.array_equal(t.sh, h[t.order])
+    assert grow > 1.5    # the fast ones really did leave their cells
+    worst = 1.0
+    for nd in range(t.n_nodes):
+        s, c = t.start[nd], t.count[nd]
+        p, mm = t.spos[s:s + c], t.smass[s:s + c]
+        assert np.all(t.bmin[nd] == p.min(0)) and np.all(t.bmax[nd] == p.max(0))
+        assert t.hmax[nd] == t.sh[s:s + c].max()
+        assert np.isclose(t.mass[nd], mm.sum(), rtol=1e-13)
+        com = (mm[:, None] * p).sum(0) / mm.sum()
+        assert np.allclose(t.com[nd], com, rtol=0, atol=1e-12 * (1 + np.abs(com).max()))
+        d = p - com
+        r2 = (d * d).sum(1)
+        q = np.array([(mm * (3 * d[:, 0] ** 2 - r2)).sum(), (mm * 3 * d[:, 0] * d[:, 1]).sum()])
+        assert np.allclose(t.quad[nd, [0, 3]], q, rtol=1e-9, atol=1e-11 * mm.sum() * (1 + r2.max()))
+        # the cell about the built centre holds the box, and is never smaller than built
+        assert t.half[nd] >= t0.half[nd]
+        assert np.all(np.abs(p[:, :ndim] - t.centre[nd, :ndim]) <= t.half[nd])
+        worst = max(worst, t.half[nd] / t0.half[nd])
+    assert grow == worst
+    # neighbour queries: the lists of a fresh build at the new positions, exactly
+    f = build_tree(pos, m, ndim, hsml=h)
+    a, b = neighbours_symmetric(t, pos, h, None), neighbours_symmetric(f, pos, h, None)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    qp, qr = pos[::7], 1.5 * h[::7]
+    a, b = neighbours_gather(t, pos, qp, qr), neighbours_gather(f, pos, qp, qr)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    # gravity: relative force errors against direct summation, refit vs fresh tree
+    eps = np.full(n, 0.02)
+    ad, _ = gravity_direct(pos, m, eps, 1.0)
+    def rms(tree):
+        at, _ = gravity_tree(tree, pos, m, eps, 1.0, 0.7)
+        e = np.linalg.norm(at - ad, axis=1) / np.linalg.norm(ad, axis=1)
+        return np.sqrt(np.mean(e ** 2)), e.max()
+    (rr, rmax), (fr, fmax) = rms(t), rms(f)
+    assert rr < 2.0 * fr + 1e-4 and rmax < 0.02, (rr, fr, rmax, fmax)
+    # a refit of the refit against the built cells: the same tree as one refit
+    t2, g2 = refit_tree(t, pos, m, hsml=h, half0=t0.half)
+    assert g2 == grow and np.array_equal(t2.half, t.half) and np.array_equal(t2.quad, t.quad)
+
+
 def test_robust_inputs():
     # N = 1
     t = build_tree(np.zeros((1, 3)), np.ones(1), 3)

@@ -375,66 +375,87 @@ def _build_topology(spos, keys, order, ndim, leaf_size, c0, h0):
             leaf[:nn].copy(), centre[:nn].copy(), half[:nn].copy())
 
 
+@njit(cache=True, inline="always")
+def _leaf_one(nd, spos, smass, start, count, bmin, bmax, mass, com, second):
+    """Moments of leaf nd from its particles: tight box, mass, centre of mass and second
+    moments about it (the centre of its box if massless)."""
+    s = start[nd]
+    e = s + count[nd]
+    m = 0.0
+    cx = 0.0
+    cy = 0.0
+    cz = 0.0
+    # the box in locals, updated by selects, and the massless case from the locals: with
+    # if-statements or with bmin / bmax read back, the serial pass (refit) took 4x longer
+    # (74 against 18 us at N = 3000)
+    lo0 = spos[s, 0]
+    lo1 = spos[s, 1]
+    lo2 = spos[s, 2]
+    hi0 = lo0
+    hi1 = lo1
+    hi2 = lo2
+    for i in range(s, e):
+        mi = smass[i]
+        x = spos[i, 0]
+        y = spos[i, 1]
+        z = spos[i, 2]
+        m += mi
+        cx += mi * x
+        cy += mi * y
+        cz += mi * z
+        lo0 = x if x < lo0 else lo0
+        hi0 = x if x > hi0 else hi0
+        lo1 = y if y < lo1 else lo1
+        hi1 = y if y > hi1 else hi1
+        lo2 = z if z < lo2 else lo2
+        hi2 = z if z > hi2 else hi2
+    bmin[nd, 0] = lo0
+    bmin[nd, 1] = lo1
+    bmin[nd, 2] = lo2
+    bmax[nd, 0] = hi0
+    bmax[nd, 1] = hi1
+    bmax[nd, 2] = hi2
+    if m > 0.0:
+        cx /= m
+        cy /= m
+        cz /= m
+    else:
+        cx = 0.5 * (lo0 + hi0)
+        cy = 0.5 * (lo1 + hi1)
+        cz = 0.5 * (lo2 + hi2)
+    sxx = 0.0
+    syy = 0.0
+    szz = 0.0
+    sxy = 0.0
+    sxz = 0.0
+    syz = 0.0
+    for i in range(s, e):
+        mi = smass[i]
+        dx = spos[i, 0] - cx
+        dy = spos[i, 1] - cy
+        dz = spos[i, 2] - cz
+        sxx += mi * dx * dx
+        syy += mi * dy * dy
+        szz += mi * dz * dz
+        sxy += mi * dx * dy
+        sxz += mi * dx * dz
+        syz += mi * dy * dz
+    mass[nd] = m
+    com[nd, 0] = cx
+    com[nd, 1] = cy
+    com[nd, 2] = cz
+    second[nd, 0] = sxx
+    second[nd, 1] = syy
+    second[nd, 2] = szz
+    second[nd, 3] = sxy
+    second[nd, 4] = sxz
+    second[nd, 5] = syz
+
+
 @njit(cache=True, parallel=True)
 def _leaf_moments(spos, smass, start, count, leaves, bmin, bmax, mass, com, second):
     for li in prange(leaves.shape[0]):
-        nd = leaves[li]
-        s = start[nd]
-        e = s + count[nd]
-        m = 0.0
-        cx = 0.0
-        cy = 0.0
-        cz = 0.0
-        for d in range(3):
-            bmin[nd, d] = spos[s, d]
-            bmax[nd, d] = spos[s, d]
-        for i in range(s, e):
-            mi = smass[i]
-            m += mi
-            cx += mi * spos[i, 0]
-            cy += mi * spos[i, 1]
-            cz += mi * spos[i, 2]
-            for d in range(3):
-                x = spos[i, d]
-                if x < bmin[nd, d]:
-                    bmin[nd, d] = x
-                if x > bmax[nd, d]:
-                    bmax[nd, d] = x
-        if m > 0.0:
-            cx /= m
-            cy /= m
-            cz /= m
-        else:
-            cx = 0.5 * (bmin[nd, 0] + bmax[nd, 0])
-            cy = 0.5 * (bmin[nd, 1] + bmax[nd, 1])
-            cz = 0.5 * (bmin[nd, 2] + bmax[nd, 2])
-        sxx = 0.0
-        syy = 0.0
-        szz = 0.0
-        sxy = 0.0
-        sxz = 0.0
-        syz = 0.0
-        for i in range(s, e):
-            mi = smass[i]
-            dx = spos[i, 0] - cx
-            dy = spos[i, 1] - cy
-            dz = spos[i, 2] - cz
-            sxx += mi * dx * dx
-            syy += mi * dy * dy
-            szz += mi * dz * dz
-            sxy += mi * dx * dy
-            sxz += mi * dx * dz
-            syz += mi * dy * dz
-        mass[nd] = m
-        com[nd, 0] = cx
-        com[nd, 1] = cy
-        com[nd, 2] = cz
-        second[nd, 0] = sxx
-        second[nd, 1] = syy
-        second[nd, 2] = szz
-        second[nd, 3] = sxy
-        second[nd, 4] = sxz
-        second[nd, 5] = syz
+        _leaf_one(leaves[li], spos, smass, start, count, bmin, bmax, mass, com, second)
 
 
 @njit(cache=True, inline="always")
@@ -533,13 +554,19 @@ def _level_moments(depth, leaf, nxt, bmin, bmax, mass, com, second):
 @njit(cache=True, parallel=True)
 def _quad_from_second(second, quad):
     for i in prange(second.shape[0]):
-        tr = second[i, 0] + second[i, 1] + second[i, 2]
-        quad[i, 0] = 3.0 * second[i, 0] - tr
-        quad[i, 1] = 3.0 * second[i, 1] - tr
-        quad[i, 2] = 3.0 * second[i, 2] - tr
-        quad[i, 3] = 3.0 * second[i, 3]
-        quad[i, 4] = 3.0 * second[i, 4]
-        quad[i, 5] = 3.0 * second[i, 5]
+        _quad_one(i, second, quad)
+
+
+@njit(cache=True, inline="always")
+def _quad_one(i, second, quad):
+    """Traceless quadrupole Q_ab = 3 S_ab - tr(S) delta_ab from the second moments S."""
+    tr = second[i, 0] + second[i, 1] + second[i, 2]
+    quad[i, 0] = 3.0 * second[i, 0] - tr
+    quad[i, 1] = 3.0 * second[i, 1] - tr
+    quad[i, 2] = 3.0 * second[i, 2] - tr
+    quad[i, 3] = 3.0 * second[i, 3]
+    quad[i, 4] = 3.0 * second[i, 4]
+    quad[i, 5] = 3.0 * second[i, 5]
 
 
 @njit(cache=True, parallel=True)
@@ -682,6 +709,97 @@ def tree_set_hmax(tree: Tree, h) -> Tree:
         tree.sh[:] = _gather(h, tree.order)
         tree.hmax[:] = node_max(tree, tree.sh)
     return tree
+
+
+@njit(cache=True)
+def _refit(pos, mass, hs, order, start, count, leaf, nxt, centre, half0, ndim, spos, smass,
+           sh, bmin, bmax, nmass, com, second, quad, half, hmax):
+    """One serial pass of ``refit_tree``: sorted rows, then every node after its children
+    (reverse pre-order), leaves by ``_leaf_one`` and internal nodes by ``_combine``, the
+    same operations as the build's; returns max(half / half0) over the nodes."""
+    n = order.shape[0]
+    for k in range(n):
+        i = order[k]
+        spos[k, 0] = pos[i, 0]
+        spos[k, 1] = pos[i, 1]
+        spos[k, 2] = pos[i, 2]
+        smass[k] = mass[i]
+        sh[k] = hs[i]
+    grow = 1.0
+    for nd in range(start.shape[0] - 1, -1, -1):
+        if leaf[nd]:
+            _leaf_one(nd, spos, smass, start, count, bmin, bmax, nmass, com, second)
+            m = 0.0
+            for k in range(start[nd], start[nd] + count[nd]):
+                if sh[k] > m:
+                    m = sh[k]
+            hmax[nd] = m
+        else:
+            _combine(nd, leaf, nxt, bmin, bmax, nmass, com, second)
+            m = 0.0
+            c = nd + 1
+            while c < nxt[nd]:
+                if hmax[c] > m:
+                    m = hmax[c]
+                c = nxt[c]
+            hmax[nd] = m
+        _quad_one(nd, second, quad)
+        r = half0[nd]
+        for d in range(ndim):
+            a = bmax[nd, d] - centre[nd, d]
+            b = centre[nd, d] - bmin[nd, d]
+            if a > r:
+                r = a
+            if b > r:
+                r = b
+        half[nd] = r
+        if half0[nd] > 0.0 and r > grow * half0[nd]:
+            grow = r / half0[nd]
+    return grow
+
+
+def refit_tree(tree: Tree, pos, mass, hsml=None, half0=None):
+    """The tree of moved particles on the topology of ``tree``: ``(tree', growth)``.
+
+    Keeps the particles' order and the nodes (which particles each holds) and recomputes
+    everything that depends on the positions: sorted positions, tight boxes, masses,
+    centres of mass, second moments and quadrupoles (the build's own per-node operations,
+    so at unchanged positions every array equals a fresh build's), the per-node maximum
+    of ``hsml`` and the cell sizes.  A node's particles may have left its geometric cell
+    (centre, half): its ``half`` becomes that of the smallest cube about the same centre
+    that holds its box, never less than the built one (``half0``, default ``tree.half``),
+    so the gravity opening test (cell size / distance, ``gravity._walk_rows``) stays
+    conservative; neighbour queries use the exact boxes and give the lists a rebuild
+    gives.  ``growth`` = max over nodes of half / half0 tells how far the tree has come
+    loose.  The refit tree's gravity differs from a rebuilt one's within the multipole
+    error (a different grouping).  Cost O(N), one serial pass: ~60 us at N = 3000 against
+    ~160 us for a build (one thread, hot loop; the keys, the sort and the top-down
+    topology are skipped)."""
+    n = tree.n
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    if pos.shape != (n, 3):
+        raise ValueError(f"refit_tree: pos must have shape ({n}, 3), got {pos.shape}")
+    check_finite("positions", pos)
+    mass = np.ascontiguousarray(np.broadcast_to(np.asarray(mass, dtype=np.float64), (n,)))
+    hs = (np.zeros(n) if hsml is None else
+          np.ascontiguousarray(np.broadcast_to(np.asarray(hsml, dtype=np.float64), (n,))))
+    nn = tree.n_nodes
+    spos = np.empty((n, 3))
+    smass = np.empty(n)
+    sh = np.empty(n)
+    bmin = np.empty((nn, 3))
+    bmax = np.empty((nn, 3))
+    nmass = np.empty(nn)
+    com = np.empty((nn, 3))
+    second = np.empty((nn, 6))
+    quad = np.empty((nn, 6))
+    half = np.empty(nn)
+    hmax = np.empty(nn)
+    grow = _refit(pos, mass, hs, tree.order, tree.start, tree.count, tree.leaf, tree.next,
+                  tree.centre, tree.half if half0 is None else half0, int(tree.ndim), spos,
+                  smass, sh, bmin, bmax, nmass, com, second, quad, half, hmax)
+    return tree._replace(spos=spos, smass=smass, sh=sh, bmin=bmin, bmax=bmax, mass=nmass,
+                         com=com, second=second, quad=quad, half=half, hmax=hmax), float(grow)
 
 
 # ----------------------------------------------------------------------------- queries
