@@ -22,6 +22,14 @@ Build (Barnes & Hut 1986; Warren & Salmon 1993 for the Morton/hashed constructio
    for all leaves in parallel, then level by level (deepest first, parallel within a
    level) with the parallel-axis theorem.
 
+Refit (``refit_tree``; individual time steps between rebuilds: GADGET-2, Springel 2005,
+likewise updates its tree between full constructions instead of rebuilding it every
+step): the particles
+moved, the topology and order stay; one serial pass recomputes the sorted positions and,
+children before parents, every node's box and moments with the build's own per-node
+operations, and enlarges a node's cell (``half`` about the same ``centre``) until it holds
+the node's box, so the gravity opening test stays conservative.
+
 All node quantities refer to particles in *sorted* order; ``order[k]`` is the original
 index of sorted particle ``k``. Positions are (N, 3) float64, 2D runs have z = 0.
 
