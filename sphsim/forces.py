@@ -306,8 +306,10 @@ class ForceCalculator:
         hs = gas.h if self.hydro else None
         last, base = self.tree, self._base
         act = self._gactive
+        # (not in a periodic box: a particle wrapped across it stretches its leaf over the
+        # box, so the refit would be thrown away: Kelvin-Helmholtz, 299 of 310 refits)
         if (refit and act is not None and last is not None and base is not None
-                and base[0] is last.order and last.n == gas.n
+                and base[0] is last.order and last.n == gas.n and not np.any(self.box > 0)
                 and np.count_nonzero(act) < self.REFIT_FRACTION * gas.n):
             tree, grow = T.refit_tree(last, gas.pos, gas.mass, hsml=hs, half0=base[1])
             self.calls["refit"] = self.calls.get("refit", 0) + 1

@@ -352,7 +352,8 @@ def test_small_subsets_refit_the_tree_within_a_block_only(tmp_path, monkeypatch)
     refit the last tree instead of rebuilding it (tree.refit_tree); the Evrard collapse with
     block steps then keeps its energy conservation (within 20% of the run that always
     rebuilds, and below 1e-3) and its number of updates (within 2%).  A block never refits
-    a tree from before it: the first force evaluation of every block builds afresh."""
+    a tree from before it: the first force evaluation of every block builds afresh.  In a
+    periodic box the tree is never refitted."""
     from sphsim.config import load_config
     from sphsim.forces import ForceCalculator
     from sphsim.simulation import Simulation
@@ -376,6 +377,16 @@ def test_small_subsets_refit_the_tree_within_a_block_only(tmp_path, monkeypatch)
         sim.run()
         d = read_diagnostics(str(tmp_path / name / "diagnostics.csv"))
         res[name] = (d["energy_error"][-1], sim.updates, seen)
+    # in a periodic box (wrapped particles stretch their leaves over the box) never
+    cfg = load_config(f"{ROOT}/configs/kelvin_helmholtz.yaml",
+                      ["initial_conditions.n_particles=1024", "time.t_end=0.05",
+                       "output.snapshot_dt=0.05", "integrator.timesteps=individual"])
+    sim = Simulation(cfg, str(tmp_path / "kh"), progress=False, log_stdout=False)
+    asked = []
+    orig = sim.forces._tree_for
+    sim.forces._tree_for = lambda gas, refit: (asked.append(refit), orig(gas, refit))[1]
+    sim.run()
+    assert any(asked) and sim.forces.calls.get("refit", 0) == 0
     e0, u0, seen0 = res["rebuild"]
     e1, u1, seen1 = res["refit"]
     assert not any(r for _, r in seen0)                  # REFIT_FRACTION = 0: never
