@@ -14,6 +14,12 @@ Step criteria per particle (global step = minimum):
                  L = min(H/2, 2.8 eps) (the spline-softening length; GADGET-2 uses eps), so
                  close gravitating pairs are resolved in time when eps << h
     energy       dt_u = 0.3 u / |du/dt|  where du/dt < 0  (keeps u positive)
+
+The Courant number C is divided by max(1, alpha, alpha_u) (``courant_number``): the
+viscous and conductive terms relax velocity and energy differences at a rate ~ alpha
+v_sig / h (Monaghan 1992, sec. 10.3, dt = C h / (c + 1.2 (alpha c + beta max mu))), so an
+explicit step must shrink in proportion above alpha = 1. At the usual alpha <= 1 nothing
+changes.
 """
 from __future__ import annotations
 
@@ -59,6 +65,13 @@ def _particle_dt_at(idx, h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, a
         out[k] = _dt_one(idx[k], h, vsig, acc, u, dudt, soft, courant, eta, use_hydro, adiabatic,
                          use_grav)
     return out
+
+
+def courant_number(courant, alpha, alpha_max=0.0, time_dependent=False, conductivity=0.0):
+    """The Courant number used in dt_C: ``courant / max(1, alpha_ceiling, conductivity)``,
+    alpha_ceiling = alpha, or max(alpha, alpha_max) with the time-dependent switch."""
+    a = max(float(alpha), float(alpha_max)) if time_dependent else float(alpha)
+    return float(courant) / max(1.0, a, float(conductivity))
 
 
 def particle_timesteps(gas, courant, eta, soft, use_hydro, adiabatic, use_grav=False, index=None):

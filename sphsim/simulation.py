@@ -71,6 +71,9 @@ class Simulation:
         self.sinks_on = cfg["physics"]["sinks"]["enabled"]
         self.tdep_alpha = cfg["physics"]["viscosity"]["time_dependent"]
         self.individual = cfg["integrator"]["timesteps"] == "individual"
+        v = cfg["physics"]["viscosity"]
+        self.courant = integrate.courant_number(cfg["integrator"]["courant"], v["alpha"], v["alpha_max"],
+                                                v["time_dependent"], v["conductivity"])
         self._block_info = None
         self._prepare_dir(resume, overwrite)
         self._logf = open(os.path.join(outdir, "log.txt"), "a")
@@ -348,7 +351,7 @@ class Simulation:
     def choose_dt(self) -> float:
         ic = self.cfg["integrator"]
         soft = self.forces.softening(self.gas) if self.forces.gravity else np.full(self.gas.n, 1.0)
-        dts = integrate.particle_timesteps(self.gas, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
+        dts = integrate.particle_timesteps(self.gas, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
                                                self.forces.gravity)
         dt = float(dts.min()) if self.gas.n else np.inf
         self._dts_last = dts
@@ -430,7 +433,7 @@ class Simulation:
         tau = block_dt / nt
         hyd_u = self.adiabatic and self.hydro
         soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-        dts = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro, self.adiabatic,
+        dts = integrate.particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
                                                self.forces.gravity)
         rung = integrate.rungs_for(dts, block_dt, R, int(ic["min_rung"]))
         rung = self._limit(rung, np.arange(g.n))
@@ -501,7 +504,7 @@ class Simulation:
                             rung, length, tbeg, active = rung[keep], length[keep], tbeg[keep], active[keep]
                     idx = np.flatnonzero(active)
                     soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-                    dts_a = integrate.particle_timesteps(g, ic["courant"], ic["eta_accel"], soft, self.hydro,
+                    dts_a = integrate.particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro,
                                                          self.adiabatic, self.forces.gravity, index=idx)
                     rnew = integrate.rungs_for(dts_a, block_dt, R, int(ic["min_rung"]))
                     # a longer step must start on a multiple of its own length

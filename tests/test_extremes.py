@@ -368,3 +368,37 @@ def test_periodic_h_cap_reached_mid_run_stops_with_exit_3(tmp_path):
     assert ck[-1].endswith(f"{int(rows[-1]['step']) + 1:010d}.hdf5")
     s = last_snapshot(out)
     assert np.all(np.isfinite(s.gas.h)) and np.all(s.gas.h <= 0.5)
+
+
+# ----------------------------------------------------------------------------- strong viscosity
+def test_courant_number_shrinks_with_viscosity_and_conductivity_above_one():
+    from sphsim.integrate import courant_number
+    assert courant_number(0.3, 1.0) == 0.3
+    assert courant_number(0.3, 0.5, conductivity=1.0) == 0.3
+    assert courant_number(0.3, 10.0) == pytest.approx(0.03)
+    assert courant_number(0.3, 0.2, alpha_max=4.0, time_dependent=True) == pytest.approx(0.075)
+    assert courant_number(0.3, 0.2, alpha_max=4.0, time_dependent=False) == 0.3
+    assert courant_number(0.3, 1.0, conductivity=5.0) == pytest.approx(0.06)
+
+
+def test_alpha_10_sod_stays_stable_and_conserves_energy(tmp_path):
+    """Viscosity relaxes velocity differences at a rate ~ alpha v_sig / h, so the explicit step
+    must shrink as 1/alpha (Monaghan 1992): with the plain Courant step this 2D Sod tube at alpha
+    = 10 ran to t = 0.1 with exit 0 and an energy error of 4.6e3; with the scaled step 7e-7."""
+    cfg = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "sod.yaml")
+    out = str(tmp_path / "sod_a10")
+    r = run_cli("run", cfg, "--out", out, "--quiet", "--set", "dimensions=2",
+                "--set", "initial_conditions.n_particles=3000", "--set", "physics.hydro.n_neighbours=30",
+                "--set", "physics.viscosity.alpha=10", "--set", "time.t_end=0.1", env=ENV)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = read_diag(out)
+    assert float(rows[-1]["time"]) == pytest.approx(0.1)
+    assert abs(float(rows[-1]["energy_error"])) < 1e-4
+
+
+def test_viscosity_above_its_bound_is_bad_input(tmp_path):
+    cfg = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "sod.yaml")
+    r = run_cli("run", cfg, "--out", str(tmp_path / "x"), "--quiet", "--set", "physics.viscosity.alpha=1e6",
+                env=ENV)
+    assert r.returncode == 2 and "physics.viscosity.alpha" in r.stderr and "10" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
