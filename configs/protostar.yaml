@@ -1,6 +1,6 @@
 # Front door: a rotating 1 Msun cloud core collapses into a protostar (sink) with a disk.
-# Small and fast (6000 particles, 2 cores, a few minutes); protostar_hires.yaml is the
-# research-size version.  Derived numbers for these keys: rho0 = 2.39e-10 msun/au^3
+# Small and fast (4000 particles, 2 cores, under a minute once compiled); protostar_hires.yaml
+# is the research-size version.  Derived numbers for these keys: rho0 = 2.39e-10 msun/au^3
 # (1.4e-16 g/cm^3), free-fall time t_ff = 5590 yr, isothermal sound speed
 # c_s = sqrt((2/5) alpha G M / R) = 0.0628 au/yr (0.30 km/s); the outermost equatorial gas
 # has the centrifugal radius 3 beta R = 360 au.
@@ -8,7 +8,7 @@ scenario: protostar              # generator sphsim/scenarios/protostar.py
 dimensions: 3                    # 3D (octree)
 units: {length: au, mass: msun, time: yr}   # G = 39.48 au^3 / (msun yr^2)
 initial_conditions:
-  n_particles: 4000              # gas particles (the demo: ~4 min on 2 busy cores; hires: 1e5)
+  n_particles: 4000              # gas particles (the demo: 17-55 s on 2 cores once compiled; hires: 1e5)
   seed: 1                        # same seed -> bitwise identical run
   mass: 1.0                      # cloud mass [msun]
   radius: 1000.0                 # cloud radius [au]

@@ -70,6 +70,12 @@ def config_cmd(config: str = typer.Argument(..., help="scenario YAML file"),
         typer.echo("\n# keys: default -- description")
         for k, d, desc in describe_keys():
             typer.echo(f"# {k}: {d!r} -- {desc}" if d is not None or "." in k else f"# {k} -- {desc}")
+        from sphsim.scenarios.base import all_scenarios
+        sc = all_scenarios().get(cfg["scenario"])
+        if sc is not None:
+            typer.echo(f"# keys of initial_conditions for scenario {cfg['scenario']}:")
+            for k, d, desc in describe_keys(sc.params, "initial_conditions."):
+                typer.echo(f"# {k}: {d!r} -- {desc}")
 
 
 @app.command()

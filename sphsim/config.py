@@ -216,6 +216,11 @@ class Config(_M):
                              "or domain.periodic: false")
         if self.domain.periodic and p.external_potential is not None:
             raise ValueError("physics.external_potential cannot be combined with domain.periodic: true")
+        if p.sinks.enabled and not p.hydro.enabled:
+            raise ValueError("physics.sinks.enabled needs physics.hydro.enabled: sinks form where the SPH density "
+                             "exceeds physics.sinks.density_threshold, which nothing computes without hydro; "
+                             "set physics.sinks.enabled: false (sinks already in the initial conditions then "
+                             "stay as point masses)")
         if p.viscosity.alpha_max < p.viscosity.alpha_min:
             raise ValueError("physics.viscosity.alpha_max must be >= alpha_min")
         if self.domain.box_size is not None and (len(self.domain.box_size) != 3 or min(self.domain.box_size) <= 0):

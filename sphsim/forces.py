@@ -122,6 +122,34 @@ class ForceCalculator:
             return gas.u
         return 1.5 * gas.P / np.maximum(gas.rho, 1e-300)
 
+    def output_fields(self, gas: ParticleState):
+        """``(h, rho, P)`` for a snapshot, consistent with the state written beside them; the
+        state itself is not changed, so outputs never alter a trajectory.
+
+        With hydro, P is the EOS of the stored rho and u: a force evaluation takes P from the
+        predicted u^{n+1/2} + dt/2 (du/dt)^n (KDK), which differs from the final u^{n+1} by
+        O(dt^2) (1.6e-3 relative in an Evrard run). Without hydro, nothing computes densities,
+        so H and rho are solved here (the same neighbour number and kernel; a tree built for
+        the purpose) and P is 0: renders and analysis see the gas as it is, not the initial H."""
+        from sphsim.physics import eos
+        if self.hydro:
+            if self.ecfg["type"] != "adiabatic" or gas.n == 0:
+                return gas.h, gas.rho, gas.P
+            e = self.ecfg
+            P, _ = eos.compute_eos(gas.rho, gas.u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
+            return gas.h, gas.rho, P
+        if gas.n == 0:
+            return gas.h, gas.rho, gas.P
+        from sphsim.physics import density, kernels, tree as T
+        kid = kernels.KERNELS[self.hcfg["kernel"]]
+        tree = T.build_tree(gas.pos, gas.mass, self.ndim, leaf_size=int(self.gcfg["leaf_size"]),
+                            hsml=np.abs(gas.h))
+        capped = []
+        h, rho, _, _ = density.compute_density(tree, gas.pos, gas.mass, np.where(gas.h > 0, gas.h, 0.0), self.ndim,
+                                               kid, float(self.hcfg["n_neighbours"]), self.box,
+                                               tol=float(self.hcfg["h_tolerance"]), capped_out=capped)
+        return h, rho, np.zeros(gas.n)
+
     # ------------------------------------------------------------------------------
     def compute(self, gas: ParticleState, sinks: SinkState, vel=None, u=None, active=None, since=None,
                 refit=False) -> None:

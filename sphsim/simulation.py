@@ -216,6 +216,7 @@ class Simulation:
         except ValueError as e:
             raise ConfigError(f"initial_conditions ({cfg['scenario']}): {e}")
         self.gas = ic.gas
+        self._ic_notes = list(ic.notes)
         self.sinks = ic.sinks if ic.sinks is not None else SinkState.empty(0)
         self.box = self._box(ic.box_size)
         self._check_initial_conditions(ic)
@@ -232,6 +233,9 @@ class Simulation:
         self.t_start = self.t
         self.step = 0
         self.snap_index = 0
+        self.snap_t0, self.snap_k0 = self.t_start, 0
+        self._snap_dt = float(cfg["output"]["snapshot_dt"])
+        self.last_snap_t = self.t_start
         self.dt_last = 0.0
         self.next_id = int(max(self.gas.ids.max(initial=0), self.sinks.ids.max(initial=0))) + 1
         self.e0 = None
@@ -250,7 +254,7 @@ class Simulation:
         path = ckpt.latest_checkpoint(self.ckpt_dir)
         ckpt.remove_stale_tmp(self.ckpt_dir, self.snap_dir)
         try:
-            gas, sinks, sc, _ = ckpt.read_checkpoint(path)
+            gas, sinks, sc, old_yaml = ckpt.read_checkpoint(path)
         except (OSError, KeyError, ValueError) as e:
             raise ConfigError(f"--resume: checkpoint '{path}' cannot be read ({e}); rerun with --overwrite")
         self.gas, self.sinks = gas, sinks
@@ -265,19 +269,53 @@ class Simulation:
         self.updates_bound = float(sc.get("updates_bound", 0.0))
         self._bound_updates0 = int(sc.get("updates_bound_from", 0)) if "updates_bound" in sc else self.updates
         self.box = np.array(sc["box"])
+        self._restore_snapshot_schedule(sc, old_yaml)
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = sc["rng"]
         self.woken = 0
         self.resumed = True
 
+    def _restore_snapshot_schedule(self, sc: dict, old_yaml) -> None:
+        """The snapshot times after a resume. Snapshot k is at snap_t0 + (k - snap_k0) *
+        snapshot_dt (at first t_start + k snapshot_dt). ``output.snapshot_dt`` may change on a
+        resume (INTERFACE.md): then the schedule is re-anchored so that the next snapshot is the
+        first multiple of the new interval after the last snapshot written that lies after the
+        current time; the files keep their consecutive numbers and times only increase."""
+        dt_new = float(self.cfg["output"]["snapshot_dt"])
+        dt_old = sc.get("snap_dt")
+        if dt_old is None:   # checkpoints from before the schedule was stored
+            try:
+                dt_old = float((yaml.safe_load(old_yaml) or {})["output"]["snapshot_dt"])
+            except (TypeError, KeyError, ValueError, yaml.YAMLError):
+                dt_old = dt_new
+        self.snap_t0 = float(sc.get("snap_t0", self.t_start))
+        self.snap_k0 = int(sc.get("snap_k0", 0))
+        self._snap_dt = float(dt_old)
+        self.last_snap_t = (float(sc["last_snap_t"]) if "last_snap_t" in sc
+                            else self.snapshot_time(self.snap_index - 1))
+        if dt_old != dt_new:
+            t_prev = self.last_snap_t
+            m = max(1, math.ceil((self.t - t_prev) / dt_new))
+            while t_prev + m * dt_new <= self.t + 1e-12 * max(abs(self.t), 1.0):
+                m += 1
+            self.snap_t0, self.snap_k0, self._snap_dt = t_prev + m * dt_new, self.snap_index, dt_new
+            self._schedule_note = (f"output.snapshot_dt changed from {dt_old:g} to {dt_new:g}: snapshot "
+                                   f"{self.snap_index:04d} at t = {self.snap_t0:.6g}, then every {dt_new:g}")
+
     # ------------------------------------------------------------------ outputs
     def snapshot_time(self, k: int) -> float:
-        return self.t_start + k * float(self.cfg["output"]["snapshot_dt"])
+        if self.snap_k0 == 0 and self.snap_t0 == self.t_start:
+            return self.t_start + k * self._snap_dt   # the original schedule (bitwise as before)
+        return self.snap_t0 + (k - self.snap_k0) * self._snap_dt
 
     def write_snapshot(self, index: int) -> str:
         path = os.path.join(self.snap_dir, f"snapshot_{index:04d}.hdf5")
         extra = self.cfg["output"]["extra_fields"]
         gas = self.gas
+        h, rho, P = self.forces.output_fields(gas)
+        if h is not gas.h or rho is not gas.rho or P is not gas.P:
+            gas = gas.copy()
+            gas.h, gas.rho, gas.P = h, rho, P
         if "Potential" in extra and self.forces.pot_ext is not None:
             gas = gas.copy()
             gas.pot = gas.pot + self.forces.pot_ext
@@ -289,6 +327,7 @@ class Simulation:
 
     def write_checkpoint(self) -> str:
         sc = dict(t=self.t, t_start=self.t_start, step=self.step, snap_index=self.snap_index,
+                  snap_t0=self.snap_t0, snap_k0=self.snap_k0, snap_dt=self._snap_dt, last_snap_t=self.last_snap_t,
                   dt_last=self.dt_last, next_id=self.next_id, e0=self.e0, wall=self.wall(),
                   updates=self.updates, updates_bound=self.updates_bound,
                   updates_bound_from=self._bound_updates0, box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
@@ -666,6 +705,8 @@ class Simulation:
         self.log(f"sphsim: scenario {self.cfg['scenario']}, {self.gas.n} gas particles, {self.sinks.n} sinks, "
                  f"{self.ndim}D, units {self.units.length}/{self.units.mass}/{self.units.time}, G = {self.G:.6g}")
         self.log("active modules: " + (", ".join(mods) if mods else "none (ballistic drift)"))
+        for note in getattr(self, "_ic_notes", []):
+            self.log("note: " + note)
         if self.forces.gravity and self.cfg["physics"]["gravity"]["method"] == "tree":
             from sphsim.physics.gravity import theta_warning
             w = theta_warning(float(self.cfg["physics"]["gravity"]["theta"]))
@@ -686,6 +727,8 @@ class Simulation:
             self.diag.write(self.diagnostics_row(0.0))
         else:
             self.log(f"resumed from step {self.step}, t = {self.t:.6g}")
+            if getattr(self, "_schedule_note", None):
+                self.log("note: " + self._schedule_note)
             for key in getattr(self, "_legacy", []):
                 self.log(f"note: the run predates {key}; it continues with {key} = "
                          f"{self._get(self.cfg, key)!r}, as it started")
@@ -724,6 +767,7 @@ class Simulation:
                 self.diag.write(self.diagnostics_row(dt))
                 if land and abs(self.t - self.snapshot_time(self.snap_index)) <= 1e-12 * max(abs(self.t), 1.0):
                     self.write_snapshot(self.snap_index)
+                    self.last_snap_t = self.t
                     self.snap_index += 1
                 if _time.perf_counter() - self._last_ckpt_wall > ck_wall:
                     self.write_checkpoint()
@@ -776,7 +820,7 @@ class Simulation:
         # the last regular snapshot was written at t_prev = snapshot_time(snap_index - 1);
         # write one at the final time unless it coincides; the index is not advanced, so a
         # resumed run overwrites it with the next regular snapshot (same files as one run).
-        if self.snap_index == 0 or abs(self.t - self.snapshot_time(self.snap_index - 1)) > 1e-12 * max(abs(self.t), 1):
+        if self.snap_index == 0 or abs(self.t - self.last_snap_t) > 1e-12 * max(abs(self.t), 1):
             self.write_snapshot(self.snap_index)
 
     def _desc(self) -> str:

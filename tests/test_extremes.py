@@ -283,22 +283,38 @@ def test_gravity_solver_not_called_when_gravity_off(tmp_path, monkeypatch):
         assert read_diag(sim.outdir)[-1]["e_pot"] in ("0.0", "0")
 
 
+def _counting(monkeypatch, module, name):
+    calls = []
+    fn = getattr(module, name)
+
+    def wrapped(*a, **k):
+        calls.append(1)
+        return fn(*a, **k)
+    monkeypatch.setattr(module, name, wrapped)
+    return calls
+
+
 def test_density_and_hydro_not_called_when_hydro_off(tmp_path, monkeypatch):
+    """Without hydro the steps run no density loop and no hydro; only each snapshot solves H
+    and rho once, for output (so renders do not use the initial H; test_snapshot.py)."""
     from sphsim.physics import density, hydro, tree
-    monkeypatch.setattr(density, "compute_density", _boom)
+    dens = _counting(monkeypatch, density, "compute_density")
     monkeypatch.setattr(hydro, "hydro_forces", _boom)
     sim = _sim(tmp_path, sphere(200, U_VIR), "nohydro", ["physics.hydro.enabled=false"])
     res = sim.run()
     assert res.exit_code == 0 and res.steps == 5, res.message
     assert sim.forces.calls["density"] == 0 and sim.forces.calls["hydro"] == 0
     assert sim.forces.calls["gravity"] == 6
-    # direct-summation gravity without hydro needs no tree at all
-    monkeypatch.setattr(tree, "build_tree", _boom)
+    nsnap = len(glob.glob(os.path.join(sim.outdir, "snapshots", "snapshot_*.hdf5")))
+    assert len(dens) == nsnap == 2   # t = 0 and the --max-steps stop
+    # direct-summation gravity without hydro needs no tree in its steps (only at snapshots)
+    trees = _counting(monkeypatch, tree, "build_tree")
     sim = _sim(tmp_path, sphere(200, U_VIR), "nohydro_direct",
                ["physics.hydro.enabled=false", "physics.gravity.method=direct"])
     res = sim.run()
     assert res.exit_code == 0 and res.steps == 5, res.message
     assert sim.forces.calls["tree"] == 0
+    assert len(trees) == 2
 
 
 def test_dt_min_guard_stops_with_exit_3(tmp_path):

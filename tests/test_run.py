@@ -137,6 +137,34 @@ def test_resume_is_bitwise_in_a_collapse_with_sinks_and_the_limiter(tmp_path, cl
         assert diag_equal(ref, out) == len(d["step"])
 
 
+@pytest.mark.parametrize("stop", [3, 2], ids=["at_a_snapshot", "between_snapshots"])
+def test_resume_with_a_new_snapshot_interval_keeps_time_increasing(tmp_path, cli, stop):
+    """INTERFACE.md lets output.* change on --resume. A new output.snapshot_dt used to be applied
+    to the old snapshot numbers (t = index x new interval), so time ran backwards (0.1 -> 0.04).
+    Now the next snapshot is the first multiple of the new interval after the last snapshot
+    written that lies after the current time, and the numbering stays consecutive."""
+    cfg = f"{ROOT}/configs/evrard.yaml"
+    out = str(tmp_path / "run")
+    base = ["--quiet", "--set", "initial_conditions.n_particles=500"]
+    r = cli("run", cfg, "--out", out, *base, "--max-steps", str(stop))
+    assert r.returncode == 0, r.stderr
+    t_stop = float(read_diagnostics(os.path.join(out, "diagnostics.csv"))["time"][-1])
+    r = cli("run", cfg, "--out", out, *base, "--resume", "--max-steps", "8", "--set", "output.snapshot_dt=0.02")
+    assert r.returncode == 0, r.stderr
+    t = read_diagnostics(os.path.join(out, "diagnostics.csv"))["time"]
+    assert np.all(np.diff(t) > 0), t
+    files = sorted(glob.glob(os.path.join(out, "snapshots", "snapshot_*.hdf5")))
+    assert [int(f[-9:-5]) for f in files] == list(range(len(files)))
+    times = np.array([read_snapshot(f).time for f in files])
+    assert np.all(np.diff(times) > 0), times
+    after = times[times > t_stop + 1e-12]
+    assert after.size >= 3
+    # the new snapshots lie on the 0.02 grid counted from the last snapshot before the stop (0.1 or 0)
+    t_prev = times[times <= t_stop + 1e-12].max()
+    k = (after - t_prev) / 0.02
+    np.testing.assert_allclose(k[:-1], np.round(k[:-1]), atol=1e-9)
+
+
 def test_resume_of_a_run_that_predates_a_key_continues_as_it_started(tmp_path, cli):
     """A run made before integrator.predict existed (its config.yaml lacks the key) resumes
     with the legacy value (no prediction) and ends bitwise on the uninterrupted such run."""

@@ -70,3 +70,59 @@ def test_bad_files(tmp_path):
     write_snapshot(p, 0.0, g, s, make_units("code"), 3, "x", "cubic_spline", "")
     with pytest.raises(SnapshotError, match="non-finite pos"):
         read_snapshot(p)
+
+
+def _m4(r, H):
+    """Cubic spline (M4) with support radius H, 3D normalisation (Price 2012, eq. 6-7)."""
+    q = r / H
+    w = np.where(q < 0.5, 1 - 6 * q ** 2 + 6 * q ** 3, np.where(q < 1, 2 * (1 - q) ** 3, 0.0))
+    return 8.0 / (np.pi * H ** 3) * w
+
+
+def _collapse_without_hydro(tmp_path, eos="isothermal"):
+    from conftest import run_cli, write_yaml
+    cfg = write_yaml(tmp_path / "nh.yaml", f"""
+scenario: uniform_sphere
+units: code
+initial_conditions: {{n_particles: 1000, internal_energy: 0.0, seed: 2}}
+physics:
+  gravity: {{theta: 0.5, softening: 0.002}}
+  hydro: {{enabled: false, n_neighbours: 50}}
+time: {{t_end: 0.8}}
+output: {{snapshot_dt: 0.8}}
+""")
+    out = str(tmp_path / "nh")
+    r = run_cli("run", cfg, "--out", out, "--quiet", env={"OMP_WAIT_POLICY": "passive"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    return [read_snapshot(f"{out}/snapshots/snapshot_000{k}.hdf5") for k in (0, 1)]
+
+
+def test_snapshots_without_hydro_hold_the_density_of_the_current_positions(tmp_path):
+    """With hydro off nothing in the steps computes densities; each snapshot solves H and rho for
+    output. The written values must satisfy the SPH definitions at the written positions: rho_i
+    = sum_j m_j W(r_ij, H_i) (brute force here) with (4 pi / 3) H_i^3 rho_i = N_ngb m (eta
+    relation, 50 neighbours); before, the t = 0 H was written at every time (render blurred)."""
+    s0, s1 = _collapse_without_hydro(tmp_path)
+    g = s1.gas
+    assert np.median(g.h) < 0.6 * np.median(s0.gas.h)   # the cloud has contracted
+    for i in range(0, g.n, 97):
+        r = np.linalg.norm(g.pos - g.pos[i], axis=1)
+        rho = np.sum(g.mass * _m4(r, g.h[i]))
+        assert rho == pytest.approx(g.rho[i], rel=1e-9)
+        assert 4 * np.pi / 3 * g.h[i] ** 3 * g.rho[i] / g.mass[i] == pytest.approx(50.0, rel=1e-3)
+    assert np.all(g.P == 0.0)   # no EOS is in play without hydro
+
+
+def test_adiabatic_snapshot_pressure_is_the_eos_of_the_written_u_and_rho(tmp_path):
+    """The force pass takes P from the predicted u (KDK); the snapshot's Pressure must be
+    (gamma - 1) rho u of the Density and InternalEnergy written beside it (it was off by up to
+    1.6e-3 relative in an Evrard run)."""
+    import os
+    from conftest import ROOT, run_cli
+    out = str(tmp_path / "ev")
+    r = run_cli("run", os.path.join(ROOT, "configs", "evrard.yaml"), "--out", out, "--quiet",
+                "--set", "initial_conditions.n_particles=500", "--set", "time.t_end=0.3",
+                "--set", "output.snapshot_dt=0.3", env={"OMP_WAIT_POLICY": "passive"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    g = read_snapshot(f"{out}/snapshots/snapshot_0001.hdf5").gas
+    np.testing.assert_allclose(g.P, (1.6667 - 1.0) * g.rho * g.u, rtol=1e-12)

@@ -32,6 +32,7 @@ class Snapshot:
     kernel: str
     config_yaml: str
     extra: dict  # optional datasets read back (Acceleration, Potential)
+    units_declared: bool = False  # the file gives its unit factors (/Units, or GADGET-4 /Parameters)
 
 
 def atomic_h5_write(path: str, writer) -> None:
@@ -151,7 +152,8 @@ _DIMS = {"Coordinates": (0, 1, 0), "Velocities": (0, 1, -1), "Masses": (1, 0, 0)
 def dataset_unit_attrs(name: str, units: Units) -> dict:
     """Per-dataset unit attributes in the OWLS / EAGLE convention, which pynbody's
     GADGET-HDF reader reads for any array: ``VarDescription`` (the unit as powers of U_M,
-    U_L, U_T), ``CGSConversionFactor`` (U_M^a U_L^b U_T^c) and the cosmological exponents
+    U_L, U_T: the OWLS / EAGLE symbols, in which U_T is time, as pynbody parses them, not
+    SWIFT's temperature), ``CGSConversionFactor`` (U_M^a U_L^b U_T^c) and the cosmological exponents
     ``aexp-scale-exponent`` and ``h-scale-exponent`` (0: physical, no little h)."""
     if name not in _DIMS:
         return {}
@@ -240,9 +242,12 @@ def read_snapshot(path: str, validate: bool = True) -> Snapshot:
                 raise SnapshotError(f"'{path}' is not a GADGET-style snapshot: it has no /Header or /PartType0 group")
             hd = f["Header"].attrs
             g = f["PartType0"]
-            for k in ("Coordinates", "Masses"):
-                if k not in g:
-                    raise SnapshotError(f"'{path}': /PartType0/{k} is missing")
+            mtab = np.asarray(hd.get("MassTable", np.zeros(6)), dtype=np.float64).ravel()
+            if "Coordinates" not in g:
+                raise SnapshotError(f"'{path}': /PartType0/Coordinates is missing")
+            if "Masses" not in g and not (mtab.size > 0 and mtab[0] > 0):
+                raise SnapshotError(f"'{path}': /PartType0/Masses is missing (and /Header MassTable[0] is 0): "
+                                    f"give every particle's mass, or one mass for all in MassTable[0]")
             pos = np.asarray(g["Coordinates"][...], dtype=np.float64)
             n = pos.shape[0]
             if pos.ndim != 2 or pos.shape[1] not in (2, 3):
@@ -261,7 +266,7 @@ def read_snapshot(path: str, validate: bool = True) -> Snapshot:
                 vel = np.hstack([vel, np.zeros((n, 1))])
             if pos.shape[1] == 2:
                 pos = np.hstack([pos, np.zeros((n, 1))])
-            mass = ds(g, "Masses", (n,))
+            mass = ds(g, "Masses", (n,)) if "Masses" in g else np.full(n, float(mtab[0]))
             ids = np.asarray(g["ParticleIDs"][...], dtype=np.uint64) if "ParticleIDs" in g else np.arange(n, dtype=np.uint64)
             gas = ParticleState.from_arrays(pos, vel, mass, u=ds(g, "InternalEnergy", (n,)),
                                             h=ds(g, "SmoothingLength", (n,)), ids=ids)
@@ -277,19 +282,31 @@ def read_snapshot(path: str, validate: bool = True) -> Snapshot:
             sinks = SinkState.empty(0)
             if "PartType5" in f:
                 s = f["PartType5"]
-                ns = s["Masses"].shape[0]
+                m5 = float(mtab[5]) if mtab.size > 5 else 0.0
+                for k in ("Coordinates", "Velocities") + (() if m5 > 0 else ("Masses",)):
+                    if k not in s:
+                        raise SnapshotError(f"'{path}': /PartType5/{k} is missing (sink particles need "
+                                            f"Coordinates, Velocities and Masses, or MassTable[5])")
+                ns = s["Coordinates"].shape[0]
                 sinks = SinkState.empty(ns)
-                sinks.pos[:] = s["Coordinates"][...]
-                sinks.vel[:] = s["Velocities"][...]
-                sinks.mass[:] = s["Masses"][...]
-                sinks.ids[:] = s["ParticleIDs"][...]
+                sinks.pos[:] = ds(s, "Coordinates", (ns, 3))
+                sinks.vel[:] = ds(s, "Velocities", (ns, 3))
+                sinks.mass[:] = ds(s, "Masses", (ns,)) if "Masses" in s else m5
+                if "ParticleIDs" in s:
+                    sinks.ids[:] = np.asarray(s["ParticleIDs"][...]).astype(np.uint64)
+                else:
+                    sinks.ids[:] = np.arange(n, n + ns, dtype=np.uint64)
                 if "AccretionRadius" in s:
                     sinks.racc[:] = s["AccretionRadius"][...]
                 if "SpinAngularMomentum" in s:
                     sinks.spin[:] = s["SpinAngularMomentum"][...]
             units = Units()
+            ua = None
             if "Units" in f:
                 ua = f["Units"].attrs
+            elif "Parameters" in f and "UnitLength_in_cm" in f["Parameters"].attrs:
+                ua = f["Parameters"].attrs  # GADGET-4 keeps its unit factors with the parameters
+            if ua is not None:
                 # SWIFT names (sphsim's own), else the GADGET / OWLS names of other codes
                 UL = float(ua.get("Unit length in cgs (U_L)", ua.get("UnitLength_in_cm", 1.0)))
                 UM = float(ua.get("Unit mass in cgs (U_M)", ua.get("UnitMass_in_g", 1.0)))
@@ -306,7 +323,8 @@ def read_snapshot(path: str, validate: bool = True) -> Snapshot:
             snap = Snapshot(time=float(hd.get("Time", 0.0)), gas=gas, sinks=sinks, units=units,
                             ndim=int(hd.get("Dimension", 3)), box_size=float(hd.get("BoxSize", 0.0)),
                             scenario=_attr_str(hd.get("Scenario", b"unknown")),
-                            kernel=_attr_str(hd.get("Kernel", b"cubic_spline")), config_yaml=cfg, extra=extra)
+                            kernel=_attr_str(hd.get("Kernel", b"cubic_spline")), config_yaml=cfg, extra=extra,
+                            units_declared=ua is not None)
     except SnapshotError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as e:

@@ -53,6 +53,7 @@ class InitialConditions:
     sinks: Optional[SinkState] = None
     box_size: Optional[tuple] = None  # periodic box (Lx, Ly, Lz) the generator used, if any
     time: float = 0.0
+    notes: list = field(default_factory=list)  # lines for the run's log (what was assumed or converted)
 
 
 @dataclass
