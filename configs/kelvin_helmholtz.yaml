@@ -22,7 +22,6 @@ initial_conditions:
 physics:
   gravity:
     enabled: false               # no gravity (periodic)
-    softening: 0.01              # (unused)
   hydro:
     enabled: true                # SPH
     kernel: wendland_c2          # no pairing instability at high neighbour numbers

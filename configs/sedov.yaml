@@ -19,7 +19,6 @@ initial_conditions:
 physics:
   gravity:
     enabled: false               # no gravity (periodic)
-    softening: 0.01              # (unused)
   hydro:
     enabled: true                # SPH
     kernel: cubic_spline         # M4 kernel

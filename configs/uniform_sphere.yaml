@@ -35,6 +35,6 @@ integrator:
   courant: 0.3                   # Courant factor
   eta_accel: 0.02                # tighter acceleration criterion near the end of the collapse
 time:
-  t_end: 1.0                     # 0.9 t_ff: radii have shrunk to ~ 0.25 of their start
+  t_end: 1.0                     # 0.9 t_ff: radii have shrunk to 0.35 of their start (analytic)
 output:
   snapshot_dt: 0.1               # snapshot interval

@@ -74,10 +74,15 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, nargs="+", default=[10000])
     ap.add_argument("--t-end", type=float, default=3.0)
-    ap.add_argument("--ref", default=os.path.join(ROOT, "..", "shared", "reference", "evrard_t0.8_ppm.dat"))
+    ap.add_argument("--ref", default=os.path.join(ROOT, "docs", "validation", "reference", "evrard_t0.8_ppm.dat"),
+                    help="the 1-D PPM reference profile at t = 0.8 (Steinmetz & Mueller 1993)")
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "validation"))
     ap.add_argument("--set", action="append", default=[])
     a = ap.parse_args()
+    if not os.path.exists(a.ref):
+        print(f"error: reference file '{a.ref}' does not exist: pass --ref PATH", file=sys.stderr)
+        sys.exit(2)
+    os.makedirs(a.out, exist_ok=True)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

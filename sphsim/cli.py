@@ -43,6 +43,9 @@ def run(config: str = typer.Argument(..., help="scenario YAML file, e.g. configs
             note = preset_note(config, set_)
             if note:
                 typer.echo(note)
+            from sphsim.config import unused_keys
+            for w in unused_keys(config, set_, cfg):
+                typer.echo("warning: " + w)
         outdir = out or os.path.join("runs", os.path.splitext(os.path.basename(config))[0])
         from sphsim.simulation import Simulation
         sim = Simulation(cfg, outdir, resume=resume, overwrite=overwrite, max_steps=max_steps,

@@ -316,7 +316,11 @@ def _format_errors(e: ValidationError, model: type, prefix: str, source: str, se
                     sval += f"; write it as a plain integer, e.g. {int(float(val))}"
                 except ValueError:
                     pass
-            lines.append(f"key '{loc}' in {src}: {err['msg'].removeprefix('Value error, ')}{sval}.")
+            msg = err['msg'].removeprefix('Value error, ')
+            if loc == "units" and err["type"] in ("model_type", "dict_type", "model_attributes_type"):
+                msg = ("write `code` (dimensionless, G = 1) or a mapping of unit names, e.g. "
+                       "{length: au, mass: msun, time: yr}")
+            lines.append(f"key '{loc}' in {src}: {msg}{sval}.")
     return "\n".join(lines)
 
 
@@ -408,6 +412,40 @@ def resolve(raw: dict, overrides: dict | None = None, source: str = "config") ->
     # canonical key order for printing
     order = list(Config.model_fields)
     return {k: out[k] for k in order}
+
+
+# which equations of state read which physics.eos key (sphsim/physics/eos.py)
+EOS_KEYS = {"K": ("polytropic",), "cs": ("isothermal", "barotropic"), "rho_crit": ("barotropic",),
+            "gamma": ("adiabatic", "polytropic", "barotropic")}
+
+
+def unused_key(key: str, cfg: dict) -> Optional[str]:
+    """Why the dotted ``key`` has no effect on a run of the resolved ``cfg`` (None if it has):
+    an EOS constant the chosen equation of state does not read, a key of a module that is
+    switched off, the time-dependent viscosity's bounds without the switch, the block-step
+    hierarchy with global steps."""
+    ph = cfg["physics"]
+    parts = key.split(".")
+    if parts[:2] == ["physics", "eos"] and len(parts) == 3 and parts[2] in EOS_KEYS:
+        t = ph["eos"]["type"]
+        if t not in EOS_KEYS[parts[2]]:
+            return (f"{key} has no effect with physics.eos.type {t} (it is read by "
+                    f"{' and '.join(EOS_KEYS[parts[2]])})")
+    for mod in ("gravity", "sinks"):
+        if parts[:2] == ["physics", mod] and len(parts) == 3 and parts[2] != "enabled" and not ph[mod]["enabled"]:
+            return f"{key} has no effect: physics.{mod}.enabled is false"
+    if key in ("physics.viscosity.alpha_min", "physics.viscosity.alpha_max") and not ph["viscosity"]["time_dependent"]:
+        return f"{key} has no effect: physics.viscosity.time_dependent is false"
+    if key in ("integrator.max_rungs", "integrator.min_rung", "integrator.predict") \
+            and cfg["integrator"]["timesteps"] != "individual":
+        return f"{key} has no effect with integrator.timesteps global"
+    return None
+
+
+def unused_keys(path: str, sets: list[str] | None, cfg: dict) -> list[str]:
+    """``unused_key`` for every key the config file or ``--set`` gives explicitly."""
+    raw = _deep_merge(load_yaml(path), parse_set(sets))
+    return [w for w in (unused_key(k, cfg) for k in _dotted_keys(raw)) if w]
 
 
 def preset_note(path: str, sets: list[str] | None = None) -> Optional[str]:

@@ -722,6 +722,7 @@ class Simulation:
                 msg = f"the initial conditions are not a valid state: {e}"
                 self.log("error: " + msg, echo=False)   # the CLI prints it (stderr, exit 2)
                 return RunResult(2, msg, self.step, self.t)
+            self._initial_warnings()
             self.write_snapshot(0)
             self.snap_index = 1
             self.diag.write(self.diagnostics_row(0.0))
@@ -815,6 +816,20 @@ class Simulation:
             if self.sinks.n:
                 _, self.forces.pot_ext_sinks = potentials.external_acceleration(
                     self.forces.ext_id, self.forces.ext_params, self.sinks.pos, self.G)
+
+    def _initial_warnings(self) -> None:
+        """Settings that run, but probably not as meant (checked once, on the initial state)."""
+        sk = self.cfg["physics"]["sinks"]
+        if self.sinks_on and self.gas.n:
+            thr = float(sk["density_threshold"])
+            k = int(np.count_nonzero(self.gas.rho > thr))
+            if k:
+                self.log(f"warning: {k} of {self.gas.n} gas particles already exceed physics.sinks.density_threshold "
+                         f"= {thr:g} at the start (max density {self.gas.rho.max():.4g}); sinks may form at once "
+                         f"wherever the other checks pass: raise the threshold above the initial densities")
+        if not self.sinks_on and self.sinks.n:
+            self.log(f"note: the initial conditions hold {self.sinks.n} sink particles; with physics.sinks.enabled "
+                     f"false they stay as point masses (gravity only, no accretion)")
 
     def _final_snapshot_if_needed(self) -> None:
         # the last regular snapshot was written at t_prev = snapshot_time(snap_index - 1);

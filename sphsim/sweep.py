@@ -491,7 +491,7 @@ def _wait_for_lock(pointdir: str, echo=None, timeout: float = 300.0) -> None:
 
 def plan(config: str, grid, zips, sets, out: Optional[str]):
     """Validate the sweep and every point; decide per point: skip / resume / overwrite / fresh."""
-    from sphsim.config import ConfigError, load_config, parse_set
+    from sphsim.config import ConfigError, load_config, parse_set, unused_key
     keys, pts = expand_grid(grid, zips)
     base = load_config(config, sets)
     check_keys(base, keys, list(_flatten(parse_set(sets))))
@@ -509,6 +509,16 @@ def plan(config: str, grid, zips, sets, out: Optional[str]):
             p.action = "invalid"
             p.row = {"status": "failed", "message": p.error}
         points.append(p)
+    # a swept key that no point reads makes every point the same run
+    cfgs = []
+    for p in points:
+        if p.action != "invalid":
+            cfgs.append(load_config(config, list(sets or []) + p.sets))
+    for k in keys:
+        why = [unused_key(k, c) for c in cfgs]
+        if cfgs and all(why):
+            raise ConfigError(f"--grid/--zip {k}: {why[0]}, so every point would be the same run; sweep a "
+                              f"key the scene uses")
     names = [p.name for p in points]
     if len(set(names)) != len(names):
         raise ConfigError("two grid points map to the same directory name; use values that differ in "

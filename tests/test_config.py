@@ -162,3 +162,44 @@ def test_file_start_time_that_cannot_run_exit2(tmp_path, cli, t0, needle):
                                         "time: {t_end: 0.1}\n")
     r = cli("run", p, "--out", str(tmp_path / "run"), "--quiet")
     assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("sets,key,needle", [
+    (["physics.eos.type=barotropic", "physics.eos.K=3"], "physics.eos.K", "read by polytropic"),
+    (["physics.eos.type=isothermal", "physics.eos.gamma=1.4"], "physics.eos.gamma", "physics.eos.type isothermal"),
+    (["physics.eos.type=adiabatic", "physics.eos.cs=2"], "physics.eos.cs", "isothermal and barotropic"),
+    (["physics.gravity.enabled=false", "physics.gravity.theta=0.3"], "physics.gravity.theta", "gravity.enabled is false"),
+    (["physics.sinks.accretion_radius=0.1"], "physics.sinks.accretion_radius", "sinks.enabled is false"),
+    (["physics.viscosity.alpha_max=2"], "physics.viscosity.alpha_max", "time_dependent is false"),
+    (["integrator.max_rungs=5"], "integrator.max_rungs", "timesteps global"),
+])
+def test_keys_without_effect_are_named(tmp_path, sets, key, needle):
+    from sphsim.config import unused_key, unused_keys
+    path = write_yaml(tmp_path / "c.yaml", GOOD)
+    cfg = load_config(path, sets)
+    ws = unused_keys(path, sets, cfg)
+    assert any(w.startswith(key) and needle in w for w in ws), ws
+    # and the same key where it is read: no warning
+    assert unused_key("physics.eos.K", load_config(path, ["physics.eos.type=polytropic"])) is None
+    assert unused_key("physics.eos.gamma", load_config(path, ["physics.eos.type=adiabatic"])) is None
+
+
+def test_shipped_configs_set_no_key_without_effect():
+    import glob
+    import os
+    from sphsim.config import unused_keys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for path in sorted(glob.glob(os.path.join(root, "configs", "*.yaml"))):
+        assert unused_keys(path, [], load_config(path)) == [], path
+
+
+def test_sweep_over_a_key_without_effect_is_bad_input(tmp_path, cli):
+    path = write_yaml(tmp_path / "c.yaml", GOOD)
+    r = cli("sweep", path, "--grid", "physics.eos.K=0.1,3", "--out", str(tmp_path / "sw"), "--max-steps", "1")
+    assert r.returncode == 2 and "physics.eos.K has no effect" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_units_value_error_says_what_to_write():
+    with pytest.raises(ConfigError, match=r"write `code`.*\{length: au, mass: msun, time: yr\}.*got 'cgs'"):
+        resolve(yaml.safe_load(GOOD), parse_set(["units=cgs"]))

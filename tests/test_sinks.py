@@ -447,3 +447,23 @@ def test_boss_bodenheimer_forms_two_sinks(tmp_path):
     assert sim.sinks.n == 2 and m["n_sink"] == 2
     assert m["bound_fragment_pairs"] == 1, m
     assert 100.0 < m["best_pair_separation"] < 2000.0, m
+
+
+def test_threshold_below_the_initial_density_warns(tmp_path):
+    """A density_threshold the initial gas already exceeds turns gas into sinks in the first
+    step (908 of 2000 particles in an audit run); the run says so at the start."""
+    from conftest import ROOT
+    from sphsim.config import load_config
+    from sphsim.simulation import Simulation
+    cfg = load_config(os.path.join(ROOT, "configs", "protostar.yaml"),
+                      ["initial_conditions.n_particles=500", "physics.sinks.density_threshold=1e-12",
+                       "output.checkpoint_wall_s=1e9"])
+    sim = Simulation(cfg, str(tmp_path / "p"), max_steps=0, progress=False, log_stdout=False)
+    assert sim.run().exit_code == 0
+    log = open(tmp_path / "p" / "log.txt").read()
+    assert "500 of 500 gas particles already exceed physics.sinks.density_threshold = 1e-12" in log
+    cfg = load_config(os.path.join(ROOT, "configs", "protostar.yaml"),
+                      ["initial_conditions.n_particles=500", "output.checkpoint_wall_s=1e9"])
+    sim = Simulation(cfg, str(tmp_path / "q"), max_steps=0, progress=False, log_stdout=False)
+    assert sim.run().exit_code == 0
+    assert "already exceed" not in open(tmp_path / "q" / "log.txt").read()
