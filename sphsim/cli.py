@@ -29,15 +29,22 @@ def run(config: str = typer.Argument(..., help="scenario YAML file, e.g. configs
         resume: bool = typer.Option(False, "--resume", help="continue from the latest checkpoint in --out"),
         overwrite: bool = typer.Option(False, "--overwrite", help="replace a run already in --out"),
         max_steps: Optional[int] = typer.Option(None, "--max-steps", help="bound on the total number of steps"),
-        quiet: bool = typer.Option(False, "--quiet", help="no progress bar or log lines")):
+        quiet: bool = typer.Option(False, "--quiet", help="no progress bar or log lines"),
+        from_: Optional[str] = typer.Option(None, "--from", help="start from this snapshot (an earlier run's, e.g. "
+                                            "after an exit 3, or a GADGET/SWIFT file) with CONFIG's physics, at "
+                                            "the snapshot's time")):
     """Run a scenario."""
     from sphsim.config import ConfigError, load_config
     if max_steps is not None and max_steps < 0:
         fail("--max-steps must be >= 0")
     if resume and overwrite:
         fail("--resume continues the run in --out and --overwrite replaces it: give one of them")
+    if from_ is not None and resume:
+        fail("--from starts a new run from a snapshot and --resume continues the run in --out: give one of them")
+    if from_ is not None and not os.path.isfile(from_):
+        fail(f"--from '{from_}' is not a file: give a snapshot, e.g. runs/NAME/snapshots/snapshot_0003.hdf5")
     try:
-        cfg = load_config(config, set_)
+        cfg = load_config(config, set_, from_snapshot=from_)
         if not quiet:
             from sphsim.config import preset_note
             note = preset_note(config, set_)
@@ -46,6 +53,8 @@ def run(config: str = typer.Argument(..., help="scenario YAML file, e.g. configs
             from sphsim.config import unused_keys
             for w in unused_keys(config, set_, cfg):
                 typer.echo("warning: " + w)
+            if from_ is not None:
+                typer.echo(f"note: starting from '{from_}' (scenario file) instead of the config's initial conditions")
         outdir = out or os.path.join("runs", os.path.splitext(os.path.basename(config))[0])
         from sphsim.simulation import Simulation
         sim = Simulation(cfg, outdir, resume=resume, overwrite=overwrite, max_steps=max_steps,

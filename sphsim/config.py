@@ -471,8 +471,16 @@ def _lookup(d: dict, key: str):
     return d
 
 
-def load_config(path: str, sets: list[str] | None = None) -> dict:
+def load_config(path: str, sets: list[str] | None = None, from_snapshot: Optional[str] = None) -> dict:
+    """The resolved config of the file ``path`` with ``--set`` overrides. ``from_snapshot``
+    (``sphsim run --from FILE``): the run starts from that snapshot instead of the config's
+    initial conditions, i.e. ``scenario: file`` with ``initial_conditions: {path: FILE}``
+    (``--set initial_conditions.*`` still applies)."""
     raw = load_yaml(path)
+    if from_snapshot is not None:
+        raw = dict(raw)
+        raw["scenario"] = "file"
+        raw["initial_conditions"] = {"path": from_snapshot}
     return resolve(raw, parse_set(sets), source=f"'{path}'")
 
 

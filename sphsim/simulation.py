@@ -115,7 +115,9 @@ class Simulation:
             if key is not None:
                 raise ConfigError(f"--resume: key '{key}' differs from the run in '{d}' "
                                   f"(was {self._get(old, key)!r}, now {self._get(self.cfg, key)!r}); only time.t_end "
-                                  f"and output.* may change on resume. Use the run's config, or a new --out DIR.")
+                                  f"and output.* may change on resume. Use the run's config, or a new --out DIR; to "
+                                  f"go on from this run's last snapshot with the new settings: sphsim run CONFIG "
+                                  f"--from {self._last_snapshot_hint(d)} --out NEW_DIR")
             last = ckpt.latest_checkpoint(self.ckpt_dir)
             if last is None:
                 raise ConfigError(f"--resume: '{self.ckpt_dir}' holds no checkpoint to continue from; "
@@ -781,6 +783,10 @@ class Simulation:
                              f"wall {self.wall():.0f} s)")
         except Unphysical as e:
             code, msg = 3, f"unphysical state: {e}"
+            last = self._last_snapshot_hint(self.outdir)
+            if last:
+                msg += (f". To go on with changed settings from the last snapshot: sphsim run CONFIG --from {last} "
+                        f"--out NEW_DIR --set KEY=VALUE")
         except KeyboardInterrupt:
             code, msg = 130, f"interrupted at step {self.step}, t = {self.t:.6g}; resume with --resume"
             if self._in_step:
@@ -816,6 +822,12 @@ class Simulation:
             if self.sinks.n:
                 _, self.forces.pot_ext_sinks = potentials.external_acceleration(
                     self.forces.ext_id, self.forces.ext_params, self.sinks.pos, self.G)
+
+    @staticmethod
+    def _last_snapshot_hint(d: str) -> str:
+        import glob
+        snaps = sorted(glob.glob(os.path.join(d, "snapshots", "snapshot_*.hdf5")))
+        return snaps[-1] if snaps else os.path.join(d, "snapshots", "snapshot_NNNN.hdf5")
 
     def _initial_warnings(self) -> None:
         """Settings that run, but probably not as meant (checked once, on the initial state)."""

@@ -328,6 +328,22 @@ def test_dt_min_guard_stops_with_exit_3(tmp_path):
     assert 0 < float(rows[-1]["time"]) < 1.5
     ck = sorted(glob.glob(os.path.join(out, "checkpoints", "checkpoint_*.hdf5")))
     assert ck and ck[-1].endswith(f"{int(rows[-1]['step']):010d}.hdf5")
+    # the message names how to go on with a fix: a new run --from the last snapshot
+    m = re.search(r"--from (\S+snapshot_\d{4}\.hdf5)", r.stderr)
+    assert m, r.stderr
+    snap = m.group(1)
+    t_snap = last_snapshot(out).time
+    cfg = str(tmp_path / "case.yaml")
+    out2 = str(tmp_path / "fixed")
+    r2 = run_cli("run", cfg, "--from", snap, "--out", out2, "--max-steps", "3", "--set", "integrator.dt_min=1e-9",
+                 env=ENV)
+    assert r2.returncode == 0, r2.stderr[-2000:]
+    assert "starting from" in r2.stdout
+    rows2 = read_diag(out2)
+    assert float(rows2[0]["time"]) == pytest.approx(t_snap) and len(rows2) == 4
+    # and --resume refuses the changed dt_min, pointing to --from
+    r3 = run_cli("run", cfg, "--out", out, "--resume", "--set", "integrator.dt_min=1e-9", env=ENV)
+    assert r3.returncode == 2 and "--from" in r3.stderr, r3.stderr
 
 
 def test_energy_noisy_ics_default_integrator(tmp_path):
