@@ -406,13 +406,68 @@ class Simulation:
                              f"{self.step}); start the run nearer t = 0 (initial_conditions.reset_time: true "
                              f"for a file)")
         if dt < ic["dt_min"]:
-            i = self._dt_argmin
-            pid = int(self.gas.ids[i]) if i >= 0 else -1
+            what, fix = self.step_limiter()
             raise Unphysical(f"time step {dt:.6g} fell below integrator.dt_min = {ic['dt_min']:.6g} at step {self.step}, "
-                             f"t = {self.t:.6g}, set by particle id {pid} (h = {self.gas.h[i]:.3g}, "
-                             f"rho = {self.gas.rho[i]:.3g}). Enable sinks (physics.sinks.enabled) for collapsing "
-                             f"gas, increase physics.gravity.softening, or lower integrator.dt_min.")
+                             f"t = {self.t:.6g}, set by {what}. {fix}, or lower integrator.dt_min.")
         return dt
+
+    CRAWL_S = 86400.0      # projected wall time to t_end above which a run says what slows it
+    CRAWL_AFTER_S = 60.0   # judged after this much wall time in the process,
+    CRAWL_EVERY_S = 30.0   # and again at this interval until it warns
+
+    def _check_pace(self, t_end: float) -> None:
+        """Once per process: if the pace so far projects more than a day of wall time to t_end,
+        say so and name what sets the smallest step (a run can crawl without ever reaching
+        integrator.dt_min, e.g. sinks with a tiny accretion radius)."""
+        now = _time.perf_counter()
+        if self._pace_warned or now - self._wall0 < self.CRAWL_AFTER_S or now - self._pace_checked < self.CRAWL_EVERY_S:
+            return
+        self._pace_checked = now
+        done = self.t - self._t_proc0
+        remain = (t_end - self.t) * (now - self._wall0) / done if done > 0 else math.inf
+        if remain > self.CRAWL_S:
+            self._pace_warned = True
+            what, fix = self.step_limiter()
+            hours = "more than 1e6" if not math.isfinite(remain) or remain > 3.6e9 else f"~{remain / 3600:.3g}"
+            u = "" if self.units.is_code else f" {self.units.time}"
+            self.log(f"warning: at the pace so far ({done / (now - self._wall0):.3g}{u} of simulated time per wall "
+                     f"second) reaching time.t_end = {t_end:g}{u} takes {hours} hours; the smallest step "
+                     f"({self.dt_last:.3g}{u}) is set by {what}. {fix}.")
+
+    def step_limiter(self) -> tuple[str, str]:
+        """What sets the smallest time step now, and the usual fix: ``(description, fix)``.
+        The description names the particle (gas or sink), the criterion and its inputs."""
+        ic = self.cfg["integrator"]
+        g = self.gas
+        best = (np.inf, "nothing", "")
+        if g.n:
+            soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
+            dts = integrate.particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
+                                               self.forces.gravity)
+            i = int(np.argmin(dts))
+            a = float(np.sqrt(np.sum(g.acc[i] ** 2)))
+            dt_c = self.courant * 0.5 * g.h[i] / g.vsig[i] if self.hydro and g.vsig[i] > 0 else np.inf
+            crit = ("the Courant criterion" if dt_c <= dts[i] * (1 + 1e-12) else
+                    "the energy criterion (u falling)" if self.adiabatic and g.dudt[i] < 0
+                    and 0.3 * g.u[i] / -g.dudt[i] <= dts[i] * (1 + 1e-12) else "the acceleration criterion")
+            where = (f"gas particle id {int(g.ids[i])} ({crit}: h = {g.h[i]:.3g}, rho = {g.rho[i]:.3g}, "
+                     f"v_sig = {g.vsig[i]:.3g}, |a| = {a:.3g})")
+            sink_fix = ("lower physics.sinks.density_threshold so that collapsing gas becomes a sink sooner"
+                        if self.sinks_on else "enable sinks (physics.sinks.enabled) for collapsing gas")
+            fix = (sink_fix[0].upper() + sink_fix[1:] + ", or increase physics.gravity.softening"
+                   + (", or check physics.external_potential" if crit == "the acceleration criterion"
+                      and self.forces.ext is not None else ""))
+            best = (float(dts[i]), where, fix)
+        if self.sinks.n:
+            st = integrate.sink_timesteps(self.sinks, ic["eta_accel"])
+            k = int(np.argmin(st))
+            if st[k] < best[0]:
+                a = float(np.sqrt(np.sum(self.sinks.acc[k] ** 2)))
+                best = (float(st[k]), f"sink id {int(self.sinks.ids[k])} (its acceleration criterion, "
+                        f"sqrt(eta_accel r_acc / |a|): r_acc = {self.sinks.racc[k]:.3g}, |a| = {a:.3g})",
+                        "Raise physics.sinks.accretion_radius (the sink step's length), or let close sinks "
+                        "merge (physics.sinks.merge: true)")
+        return best[1], best[2]
 
     def do_step(self, dt: float) -> None:
         g, nd = self.gas, self.ndim
@@ -684,6 +739,7 @@ class Simulation:
         self._wall0 = _time.perf_counter()
         self._last_ckpt_wall = self._wall0
         self._last_status = self._wall0
+        self._t_proc0, self._pace_warned, self._pace_checked = self.t, False, self._wall0
         t_end = float(cfg["time"]["t_end"])
         ck_wall = float(cfg["output"]["checkpoint_wall_s"])
         self.diag = DiagnosticsWriter(os.path.join(self.outdir, "diagnostics.csv"),
@@ -781,6 +837,7 @@ class Simulation:
                     self._last_status = _time.perf_counter()
                     self.log(f"  {self._desc()} dt={self.dt_last:.3g} ({100 * (self.t - self.t_start) / max(t_end - self.t_start, 1e-300):.1f}%, "
                              f"wall {self.wall():.0f} s)")
+                self._check_pace(t_end)
         except Unphysical as e:
             code, msg = 3, f"unphysical state: {e}"
             last = self._last_snapshot_hint(self.outdir)

@@ -249,3 +249,19 @@ def test_read_back_snapshot_units_are_declared(tmp_path):
           "Unit time in cgs (U_t)": TIME["yr"]}
     assert read_snapshot(write_ic(tmp_path / "a.hdf5", units=au)).units_declared
     assert not read_snapshot(write_ic(tmp_path / "b.hdf5")).units_declared
+
+
+def test_a_crawling_run_names_what_sets_its_step(tmp_path, monkeypatch):
+    """A sink with a tiny accretion radius takes steps sqrt(eta r_acc / |a|) that never reach
+    integrator.dt_min but make t_end unreachable; the run says what sets the step."""
+    from sphsim.simulation import Simulation
+    monkeypatch.setattr(Simulation, "CRAWL_AFTER_S", 0.0)
+    monkeypatch.setattr(Simulation, "CRAWL_EVERY_S", 0.0)
+    s = {"Coordinates": np.array([[0.3, 0.0, 0.0]]), "Velocities": np.zeros((1, 3)), "Masses": np.array([0.5]),
+         "ParticleIDs": np.array([10 ** 6], dtype=np.uint64), "AccretionRadius": np.array([1e-9])}
+    sim = start(tmp_path, write_ic(tmp_path / "tiny.hdf5", sinks=s), name="crawl")
+    sim.max_steps = 3
+    assert sim.run().exit_code == 0
+    log = open(tmp_path / "crawl" / "log.txt").read()
+    assert "warning: at the pace so far" in log and "set by sink id 1000000" in log, log
+    assert "physics.sinks.accretion_radius" in log
