@@ -862,8 +862,10 @@ class Simulation:
         upd = self.updates - self._bound_updates0
         if upd and self.updates_bound > 0:
             since = " since the resume" if self._bound_updates0 else ""
-            self.log(f"particle updates{since} {upd:,}; criterion bound {self.updates_bound:,.0f} (every particle "
-                     f"at exactly its own step: {upd / self.updates_bound:.2f}x fewer)")
+            b = self.updates_bound
+            bs = f"{b:,.0f}" if b >= 100 else f"{b:.3g}"
+            self.log(f"particle updates{since} {upd:,}; criterion bound {bs} (every particle "
+                     f"at exactly its own step: {upd / b:.2f}x fewer)")
         return RunResult(code, msg, self.step, self.t)
 
     def check_physical_or_stop(self) -> None:

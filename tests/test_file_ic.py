@@ -257,6 +257,7 @@ def test_a_crawling_run_names_what_sets_its_step(tmp_path, monkeypatch):
     from sphsim.simulation import Simulation
     monkeypatch.setattr(Simulation, "CRAWL_AFTER_S", 0.0)
     monkeypatch.setattr(Simulation, "CRAWL_EVERY_S", 0.0)
+    monkeypatch.setattr(Simulation, "CRAWL_S", 1.0)   # t_end needs ~2e5 such steps: far beyond 1 s
     s = {"Coordinates": np.array([[0.3, 0.0, 0.0]]), "Velocities": np.zeros((1, 3)), "Masses": np.array([0.5]),
          "ParticleIDs": np.array([10 ** 6], dtype=np.uint64), "AccretionRadius": np.array([1e-9])}
     sim = start(tmp_path, write_ic(tmp_path / "tiny.hdf5", sinks=s), name="crawl")
