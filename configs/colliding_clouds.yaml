@@ -19,7 +19,7 @@ initial_conditions:
   separation: 2500.0             # initial centre distance along x [au]
   impact_parameter: 500.0        # centre offset along y [au]
   relative_velocity: 0.4         # closing speed [au/yr]
-  alpha_therm: 0.248608          # E_therm/|E_grav| of cloud 1 (sets c_s = 0.0688 au/yr for both)
+  alpha_therm: 0.248608          # E_therm/|E_grav| of cloud 1 (u; eos.cs = 0.0688 au/yr is derived from it)
   beta_rot: 0.0                  # no cloud spin
   profile: centrally_condensed   # rho ~ 1/(1 + (r/r_core)^2): dense cores that survive the shock
   core_radius: 0.25              # r_core / radius
@@ -30,7 +30,7 @@ physics:
     method: tree                 # Barnes-Hut tree
     theta: 0.7                   # opening angle
     softening: 10.0              # Plummer-equivalent softening [au]
-    adaptive_softening: true     # gas softened by max(h, softening)
+    adaptive_softening: true     # gas softened by max(softening, H/2.8)
   hydro:
     enabled: true                # SPH
     kernel: cubic_spline         # M4 kernel

@@ -12,7 +12,7 @@ initial_conditions:
   seed: 1                        # same seed -> bitwise identical run
   mass: 1.0                      # cloud mass [msun]
   radius: 1000.0                 # cloud radius [au]
-  alpha_therm: 0.25              # E_therm / |E_grav| (sets c_s, see above)
+  alpha_therm: 0.25              # E_therm / |E_grav| (u; eos.cs below is derived from it)
   beta_rot: 0.12                 # E_rot / |E_grav|, solid-body rotation about z
   profile: uniform               # uniform sphere (or centrally_condensed)
   core_radius: 0.25              # (centrally_condensed only) r_core / radius
@@ -24,7 +24,7 @@ physics:
     method: tree                 # Barnes-Hut tree
     theta: 0.7                   # opening angle
     softening: 10.0              # Plummer-equivalent softening [au]
-    adaptive_softening: true     # gas softened by max(h, softening)
+    adaptive_softening: true     # gas softened by max(softening, H/2.8)
   hydro:
     enabled: true                # SPH
     kernel: cubic_spline         # M4 kernel

@@ -96,7 +96,7 @@ class GravityCfg(_M):
     theta: float = Field(0.7, gt=0.0, description="Barnes-Hut opening angle (0.5-0.7 accurate; >1 warns; exact forces: method: direct)")
     softening: float = Field(0.01, gt=0.0, description="Plummer-equivalent softening length (spline softening, Newtonian beyond 2.8x)")
     multipole: Literal[1, 2] = Field(2, description="1: monopole, 2: monopole + quadrupole")
-    adaptive_softening: bool = Field(False, description="soften gas with its SPH smoothing length (max of it and `softening`)")
+    adaptive_softening: bool = Field(False, description="soften gas with its SPH support: eps = max(softening, H / 2.8), where the spline softening becomes Newtonian at H")
     leaf_size: int = Field(16, ge=1, le=256, description="maximum particles per tree leaf")
 
 
@@ -439,13 +439,20 @@ def unused_key(key: str, cfg: dict) -> Optional[str]:
     if key in ("integrator.max_rungs", "integrator.min_rung", "integrator.predict") \
             and cfg["integrator"]["timesteps"] != "individual":
         return f"{key} has no effect with integrator.timesteps global"
+    if key == "initial_conditions.alpha_therm" and ph["eos"]["type"] != "adiabatic":
+        # it sets u = (3/2) c_s^2, which only an adiabatic gas reads; the others follow
+        # physics.eos.cs (the run warns at its start if the two disagree)
+        return (f"{key} has no effect on the dynamics with physics.eos.type {ph['eos']['type']}: the gas follows "
+                f"physics.eos.cs (c_s^2 = (2/3) alpha_therm |E_grav| / M); vary physics.eos.cs with it "
+                f"(--zip), or use an adiabatic EOS")
     return None
 
 
 def unused_keys(path: str, sets: list[str] | None, cfg: dict) -> list[str]:
     """``unused_key`` for every key the config file or ``--set`` gives explicitly."""
     raw = _deep_merge(load_yaml(path), parse_set(sets))
-    return [w for w in (unused_key(k, cfg) for k in _dotted_keys(raw)) if w]
+    # (alpha_therm is checked against physics.eos.cs by the run itself, which knows E_grav)
+    return [w for w in (unused_key(k, cfg) for k in _dotted_keys(raw) if k != "initial_conditions.alpha_therm") if w]
 
 
 def preset_note(path: str, sets: list[str] | None = None) -> Optional[str]:

@@ -898,6 +898,18 @@ class Simulation:
                 self.log(f"warning: {k} of {self.gas.n} gas particles already exceed physics.sinks.density_threshold "
                          f"= {thr:g} at the start (max density {self.gas.rho.max():.4g}); sinks may form at once "
                          f"wherever the other checks pass: raise the threshold above the initial densities")
+        e = self.cfg["physics"]["eos"]
+        ic = self.cfg["initial_conditions"]
+        if (self.hydro and e["type"] in ("isothermal", "barotropic") and "alpha_therm" in ic and self.gas.n
+                and np.all(self.gas.u > 0) and self.gas.u.max() <= self.gas.u.min() * (1 + 1e-9)):
+            # the generator puts E_therm = alpha_therm |E_grav| into u = (3/2) c_s^2; this gas
+            # follows physics.eos.cs instead, so the two had better agree
+            cs_ic = math.sqrt(float(self.gas.u[0]) / 1.5)
+            if abs(float(e["cs"]) / cs_ic - 1.0) > 0.02:   # (a 2D E_grav varies ~0.5% with N)
+                self.log(f"warning: initial_conditions.alpha_therm = {ic['alpha_therm']:g} means c_s = {cs_ic:.6g}, "
+                         f"but the {e['type']} gas follows physics.eos.cs = {float(e['cs']):.6g} (alpha_therm sets "
+                         f"only u, which this EOS does not read): set physics.eos.cs: {cs_ic:.6g} for the "
+                         f"alpha_therm you gave")
         if not self.sinks_on and self.sinks.n:
             self.log(f"note: the initial conditions hold {self.sinks.n} sink particles; with physics.sinks.enabled "
                      f"false they stay as point masses (gravity only, no accretion)")

@@ -342,7 +342,7 @@ def test_freefall_factor():
 def test_freefall_collapse_fast(tmp_path):
     """2000 particles on concentric shells (configs/uniform_sphere.yaml) to t = 0.8 (radii
     shrink to ~0.63): the 5 ... 100 % Lagrangian radii within 1% of the uniform free fall
-    (measured <= 0.81%, at 5%) and within 0.2% of the per-particle free fall (measured
+    (measured <= 0.78%, at 5%) and within 0.2% of the per-particle free fall (measured
     <= 0.05%). The same run from a close-packed lattice ball lags at the surface (100%:
     +4.5%, from the tangent lattice planes, see placement.shells_ball) while following
     each particle's own initial force (<= 0.3%): the solver is right, the ICs differ."""

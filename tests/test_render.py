@@ -217,7 +217,9 @@ def test_centre_follows_densest_and_sink(tmp_path):
     from sphsim.io.snapshot import read_snapshot
     from sphsim.render.camera import find_center
     snap = read_snapshot(str(tmp_path / "s.hdf5"))
-    assert np.allclose(find_center(snap, "densest"), pos[np.argmax(rho)])
+    # densest: the mass-weighted centre of the densest 1% (>= 32): the Plummer centre
+    c = find_center(snap, "densest")
+    assert np.linalg.norm(c - [5.0, -3.0, 1.0]) < 0.05, c
     assert np.allclose(find_center(snap, "sink"), [4, 2, 3])
     com = (np.sum(m[:, None] * pos, 0) + 0.5 * np.array([1, 2, 3]) + 0.8 * np.array([4, 2, 3])) / (m.sum() + 1.3)
     assert np.allclose(find_center(snap, "com"), com)
@@ -229,6 +231,23 @@ def test_centre_follows_densest_and_sink(tmp_path):
                    Units(), 3, "test", "cubic_spline", "", 1.0)
     c = find_center(read_snapshot(str(tmp_path / "p.hdf5")), "com")
     assert np.allclose(c, 0.0, atol=2e-3)   # the mass-weighted centre would sit at x = +0.125
+
+
+def test_centre_is_steady_in_a_uniform_cloud_before_a_sink_forms(tmp_path):
+    """In a near-uniform cloud the densest particle is an arbitrary one anywhere in it (an
+    audit's --center sink movie jumped by ~1000 au between frames); 'sink' without a sink is
+    the centre of mass, and 'densest' the centre of the densest 1%, both near the centre."""
+    from sphsim.io.snapshot import read_snapshot
+    from sphsim.render.camera import find_center
+    rng = np.random.default_rng(5)
+    for k in range(3):
+        x = rng.uniform(-1, 1, (20000, 3))
+        x = x[(x ** 2).sum(1) < 1][:4000] + np.array([2.0, 0.0, 0.0])
+        rho = 1.0 + 0.05 * rng.standard_normal(4000)
+        write(tmp_path / f"u{k}.hdf5", make_gas(x, np.full(4000, 1 / 4000), rho, np.full(4000, 0.2)))
+        snap = read_snapshot(str(tmp_path / f"u{k}.hdf5"))
+        assert np.linalg.norm(find_center(snap, "sink") - [2.0, 0, 0]) < 0.05
+        assert np.linalg.norm(find_center(snap, "densest") - [2.0, 0, 0]) < 0.25
 
 
 # ------------------------------------------------------------------ particles mode
@@ -433,7 +452,8 @@ def test_bad_files_exit_2(tmp_path, case):
                                        (["--cmap", "nosuchmap"], "--cmap"), (["--resolution", "1"], "--resolution"),
                                        (["--width", "-1"], "--width"), (["--vmin", "5", "--vmax", "1"], "--vmax"),
                                        (["--mode", "slice", "--quantity", "column_density"], "column_density"),
-                                       (["--rotate", "x"], "--rotate")])
+                                       (["--rotate", "x"], "--rotate"), (["--center", "1,2"], "--center"),
+                                       (["--mu", "0"], "--mu")])
 def test_bad_options_exit_2(tmp_path, args, word):
     d = make_run(tmp_path, n_snap=1, n=200)
     r = runner.invoke(app, ["render", str(d), "--resolution", "32", *args] if "--resolution" not in args
@@ -488,3 +508,83 @@ def test_every_physics_kernel_is_known_to_the_renderer():
     from sphsim.physics.kernels import KERNELS
     from sphsim.render.interpolate import kernel_names
     assert set(KERNELS) <= set(kernel_names())
+
+
+def test_colour_bar_ticks_in_a_narrow_range_differ():
+    """Under a factor 4 the bar gets linear ticks labelled with enough digits to differ (an audit
+    saw '4 x 10^-7' three times on a 3e-7 .. 5.5e-7 bar)."""
+    from sphsim.render.frames import _tick_label
+    labels = [_tick_label(v, d=1) for v in (3.5e-7, 4e-7, 4.5e-7)]
+    assert labels == [r"$3.5\times10^{-7}$", r"$4.0\times10^{-7}$", r"$4.5\times10^{-7}$"]
+    assert len({_tick_label(v, d=1) for v in (1.2, 1.4, 1.6, 1.8)}) == 4
+
+
+def test_movie_rejects_bad_fps_and_non_mp4_out(tmp_path):
+    d = make_run(tmp_path, n_snap=2, n=200)
+    for fps in ("inf", "0.01", "1000"):
+        r = runner.invoke(app, ["movie", str(d), "--resolution", "32", "--fps", fps])
+        assert r.exit_code == 2 and "--fps" in r.output and "Traceback" not in r.output, r.output
+    r = runner.invoke(app, ["movie", str(d), "--resolution", "32", "--out", str(tmp_path / "m.gif")])
+    assert r.exit_code == 2 and ".mp4" in r.output, r.output
+
+
+def _periodic_box_snapshot(path, n=16, L=1.0):
+    pos, m, rho, H = lattice(n, n, n, L / n, 1.0, hfac=2.6)
+    pos = pos - 0.5 * L
+    write_snapshot(str(path), 0.0, make_gas(pos, m, rho, H), None, Units(), 3, "test", "cubic_spline", "",
+                   L, periodic_box=np.array([L, L, L]))
+
+
+def test_periodic_box_renders_to_its_edges(tmp_path):
+    """A uniform periodic box (rho = 1, L = 1): the column density is L rho = 1 at every pixel,
+    the edges included (the particles' periodic images fill them; before, it fell to 0 over one
+    H and the auto colour limits spanned four decades), and the default view is the box."""
+    from sphsim.io.snapshot import read_snapshot
+    from sphsim.render.frames import compute_map
+    f = tmp_path / "box.hdf5"
+    _periodic_box_snapshot(f)
+    snap = read_snapshot(str(f))
+    for mode, q in (("projection", "column_density"), ("slice", "density")):
+        opts = RenderOptions(mode=mode, quantity=q, resolution=64)
+        opts.validate()
+        cam = make_camera("com")
+        cam.setup(snap)
+        assert cam.width == pytest.approx(1.0) and cam.aspect == 1.0
+        img, ext = compute_map(snap, cam.view(snap, 0, 1), opts)
+        assert ext == pytest.approx((-0.5, 0.5, -0.5, 0.5))
+        assert np.all(np.abs(img - 1.0) < 0.02), (mode, img.min(), img.max())
+
+
+def test_temperature_is_mu_mh_p_over_rho_k_for_an_isothermal_gas(tmp_path):
+    """T = mu m_H P / (rho k_B): for an isothermal gas with c_s = 0.2 km/s that is 11.53 K at mu =
+    2.38 whatever u holds (the map used (gamma - 1) u: 15 K where the gas was at 26 K)."""
+    from sphsim.io.snapshot import read_snapshot
+    from sphsim.render.frames import particle_values
+    from sphsim.units import K_BOLTZMANN, M_PROTON
+    au = make_units({"length": "au", "mass": "msun", "time": "yr"})
+    pos, m, rho, H = plummer(500)
+    gas = make_gas(pos, m, rho, H, u=np.full(500, 123.0))
+    cs = 0.2e5 / au.U_v   # 0.2 km/s in au/yr
+    gas.P[:] = cs ** 2 * gas.rho
+    write(tmp_path / "iso.hdf5", gas, units=au)
+    snap = read_snapshot(str(tmp_path / "iso.hdf5"))
+    T = 2.38 * M_PROTON * 0.2e5 ** 2 / K_BOLTZMANN
+    assert T == pytest.approx(11.53, rel=1e-3)
+    np.testing.assert_allclose(particle_values(snap, "temperature"), T, rtol=1e-10)
+    np.testing.assert_allclose(particle_values(snap, "temperature", 0.6), T * 0.6 / 2.38, rtol=1e-10)
+
+
+def test_zoom_schedule_is_rendered_again_when_the_run_grows(tmp_path):
+    """Frame k of a --zoom-to schedule depends on the frame count: after the run gains a
+    snapshot, the movie renders every frame again instead of appending a frame that zooms out."""
+    d = make_run(tmp_path, n_snap=3, n=300)
+    args = ["movie", str(d), "--resolution", "32", "--width", "4", "--zoom-to", "1", "--data"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    pos, m, rho, H = plummer(300)
+    write(d / "snapshots" / "snapshot_0003.hdf5", make_gas(pos * 0.7, m, rho / 0.343, H * 0.7), time=0.3)
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert "schedule over 3 frames" in r.output
+    w = [float(np.diff(np.load(d / "frames" / f"frame_{k:04d}.npz")["extent"][:2])[0]) for k in range(4)]
+    assert np.all(np.diff(w) < 0) and w[-1] == pytest.approx(1.0), w

@@ -360,3 +360,24 @@ def test_config_sound_speeds_match_generators():
     ic2, _ = make("protostar", 2, n_particles=cfg["initial_conditions"]["n_particles"], alpha_therm=0.25,
                   beta_rot=0.12)
     assert cfg["physics"]["eos"]["cs"] == pytest.approx(math.sqrt(ic2.gas.u[0] / 1.5), rel=1e-5)
+
+
+def test_alpha_therm_that_disagrees_with_the_eos_sound_speed_warns(tmp_path):
+    """alpha_therm sets u = (3/2) c_s^2; a barotropic gas ignores u and follows physics.eos.cs,
+    so a changed alpha_therm alone changes nothing (an audit's sweep over it gave identical
+    runs): the run says so, and a sweep over it alone is bad input (test_config.py)."""
+    from sphsim.simulation import Simulation
+    from sphsim.config import unused_key
+    base = ["initial_conditions.n_particles=500", "output.checkpoint_wall_s=1e9"]
+    logs = {}
+    for name, extra in (("same", []), ("other", ["initial_conditions.alpha_therm=0.4"])):
+        cfg = load_config(os.path.join(ROOT, "configs", "protostar.yaml"), base + extra)
+        sim = Simulation(cfg, str(tmp_path / name), max_steps=0, progress=False, log_stdout=False)
+        assert sim.run().exit_code == 0
+        logs[name] = open(tmp_path / name / "log.txt").read()
+    assert "alpha_therm" not in logs["same"]
+    assert "alpha_therm = 0.4 means c_s = 0.0794" in logs["other"] and "physics.eos.cs: 0.0794" in logs["other"]
+    cfg = load_config(os.path.join(ROOT, "configs", "protostar.yaml"))
+    assert "no effect on the dynamics" in unused_key("initial_conditions.alpha_therm", cfg)
+    assert unused_key("initial_conditions.alpha_therm",
+                      load_config(os.path.join(ROOT, "configs", "protostar.yaml"), ["physics.eos.type=adiabatic"])) is None

@@ -33,6 +33,7 @@ class Snapshot:
     config_yaml: str
     extra: dict  # optional datasets read back (Acceleration, Potential)
     units_declared: bool = False  # the file gives its unit factors (/Units, or GADGET-4 /Parameters)
+    periodic_box: Optional[np.ndarray] = None  # (3,) /Header PeriodicBox (0 on an open axis), None if absent
 
 
 def atomic_h5_write(path: str, writer) -> None:
@@ -324,7 +325,9 @@ def read_snapshot(path: str, validate: bool = True) -> Snapshot:
                             ndim=int(hd.get("Dimension", 3)), box_size=float(hd.get("BoxSize", 0.0)),
                             scenario=_attr_str(hd.get("Scenario", b"unknown")),
                             kernel=_attr_str(hd.get("Kernel", b"cubic_spline")), config_yaml=cfg, extra=extra,
-                            units_declared=ua is not None)
+                            units_declared=ua is not None,
+                            periodic_box=(np.asarray(hd["PeriodicBox"], dtype=np.float64).ravel()[:3]
+                                          if "PeriodicBox" in hd else None))
     except SnapshotError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as e:

@@ -6,12 +6,14 @@ viewer): ``--axis z`` looks down the z axis (u = x, v = y, d = z), ``--axis y`` 
 the scene by A degrees about the image's vertical (v) axis before projecting; ``A0:A1``
 spins it linearly from A0 on the first frame to A1 on the last.
 
-Centres: ``X,Y,Z`` (fixed), ``densest`` (the gas particle of highest density), ``com``
-(centre of mass of gas and sinks), ``sink`` (the most massive sink; the densest particle
+Centres: ``X,Y,Z`` (fixed), ``densest`` (the mass-weighted centre of the densest 1% of the
+gas, at least 32 particles, within half the peak density), ``com`` (centre of mass of gas
+and sinks; the box centre in a periodic box), ``sink`` (the most massive sink; ``com``
 while there is none); the last three follow the gas frame by frame.
 
 Width: ``--width W`` or, by default, the extent of the first snapshot's particles
-(centre +- (|offset| + H)) in the image plane. ``--zoom-to W1`` changes the width
+(centre +- (|offset| + H)) in the image plane; in a periodic box the box itself, with the
+data's aspect (within 1:4). ``--zoom-to W1`` changes the width
 geometrically from the first width on the first frame to W1 on the last,
 ``W(k) = W0 (W1 / W0)^(k / (n - 1))``, so a movie zooms at a constant rate.
 """
@@ -29,7 +31,7 @@ _BASIS = {"z": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
           "x": ((0, 1, 0), (0, 0, 1), (1, 0, 0))}
 
 
-def parse_center(spec: str):
+def parse_center(spec: str, ndim: int = 3):
     """``'densest' | 'com' | 'sink' | 'X,Y,Z'`` -> str or (3,) array; ValueError otherwise."""
     s = str(spec).strip().lower()
     if s in ("densest", "com", "sink"):
@@ -39,11 +41,11 @@ def parse_center(spec: str):
         vals = [float(p) for p in parts]
     except ValueError:
         vals = []
-    if len(vals) == 2:
+    if len(vals) == 2 and ndim == 2:
         vals.append(0.0)
     if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
         raise ValueError(f"--center '{spec}' is not valid: give X,Y,Z (three numbers in the run's "
-                         f"length unit, e.g. --center 0,0,0) or one of densest, com, sink")
+                         f"length unit, e.g. --center 0,0,0; X,Y in a 2D run) or one of densest, com, sink")
     return np.array(vals, dtype=np.float64)
 
 
@@ -77,23 +79,53 @@ def basis(axis: str, angle_deg: float = 0.0) -> np.ndarray:
     return e
 
 
+def periodic_lengths(snap) -> np.ndarray:
+    """(3,) periodic lengths of the snapshot (0 on an open axis): ``/Header PeriodicBox``, or
+    for files without it a cube of ``BoxSize`` when the header says the run was periodic."""
+    pb = getattr(snap, "periodic_box", None)
+    if pb is not None:
+        out = np.where(np.asarray(pb, dtype=np.float64) > 0, pb, 0.0)
+    else:
+        out = np.zeros(3)
+    if snap.ndim == 2:
+        out[2] = 0.0
+    return out
+
+
 def find_center(snap, how) -> np.ndarray:
     if not isinstance(how, str):
         return np.asarray(how, dtype=np.float64)
     g = snap.gas
     if how == "sink" and snap.sinks.n > 0:
         return snap.sinks.pos[int(np.argmax(snap.sinks.mass))].copy()
-    if how in ("densest", "sink"):
+    if how == "sink":
+        how = "com"   # no sink yet: a steady centre, not an arbitrary dense particle
+    if how == "densest":
         rho = g.rho
         if not np.any(rho > 0):
             with np.errstate(divide="ignore", invalid="ignore"):
                 rho = np.where(g.h > 0, g.mass / np.maximum(g.h, 1e-300) ** snap.ndim, 0.0)
-        return g.pos[int(np.argmax(rho))].copy()
+        # the mass-weighted centre of the densest 1% (at least 32): the peak where there is one,
+        # and near the centre, not a jumping lattice particle, where the gas is still uniform
+        k = min(g.n, max(32, g.n // 100))
+        top = np.argsort(-rho, kind="stable")[:k]
+        top = top[rho[top] >= 0.5 * rho[top[0]]] if rho[top[0]] > 0 else top
+        p = g.pos[top]
+        pb = periodic_lengths(snap)
+        if np.any(pb > 0):   # around the densest particle, minimum image
+            d = p - p[0]
+            d = np.where(pb > 0, d - pb * np.round(d / np.where(pb > 0, pb, 1.0)), d)
+            p = p[0] + d
+        m = g.mass[top]
+        return (m[:, None] * p).sum(axis=0) / m.sum()
     if how == "com":
-        if snap.box_size > 0 and g.n:
+        pb = periodic_lengths(snap)
+        if np.any(pb > 0) and g.n:
             # a periodic box has no centre of mass (and the gas may stream through it, as in
-            # Kelvin-Helmholtz): the box centre, the midpoint of the particles' extent
-            return 0.5 * (g.pos.min(axis=0) + g.pos.max(axis=0))
+            # Kelvin-Helmholtz): the box centre (periodic axes span [-L/2, L/2)), and on an
+            # open axis the midpoint of the particles' extent
+            mid = 0.5 * (g.pos.min(axis=0) + g.pos.max(axis=0))
+            return np.where(pb > 0, 0.0, mid)
         m = np.concatenate([g.mass, snap.sinks.mass])
         p = np.vstack([g.pos, snap.sinks.pos])
         return (m[:, None] * p).sum(axis=0) / m.sum()
@@ -147,13 +179,23 @@ class Camera:
         q = (g.pos - c[None, :]) @ e.T
         ru = float(np.max(np.abs(q[:, 0]) + g.h))
         rv = float(np.max(np.abs(q[:, 1]) + g.h))
+        pb = periodic_lengths(first_snap)
+        periodic = bool(np.any(pb > 0)) and not (self.rotate[0] or self.rotate[1])
+        if periodic:
+            # a periodic box: exactly the box along its periodic axes (the wrapped images fill
+            # it to the edge), the particles' extent along an open one
+            bu, bv = float(np.abs(e[0]) @ pb), float(np.abs(e[1]) @ pb)
+            ru = 0.5 * bu if bu > 0 else ru
+            rv = 0.5 * bv if bv > 0 else rv
         if not (ru > 0 and math.isfinite(ru)):
             ru = rv = 1.0
         if self.width is None:
-            self.width = 2.0 * max(ru, rv) if first_snap.ndim == 3 else 2.0 * ru
-            if first_snap.ndim == 2:
-                # 2D runs: keep the data's aspect (e.g. a shock tube), within 1:4
-                self.aspect = float(np.clip(rv / ru, 0.25, 1.0))
+            if first_snap.ndim == 2 or periodic:
+                # 2D runs and periodic boxes: keep the data's aspect (a shock tube), within 1:4
+                self.width = 2.0 * max(ru, rv)
+                self.aspect = float(np.clip(rv / ru, 0.25, 1.0)) if rv <= ru else 1.0
+            else:
+                self.width = 2.0 * max(ru, rv)
         else:
             self.aspect = 1.0
 
@@ -168,6 +210,6 @@ class Camera:
 
 
 def make_camera(center: str = "com", width: Optional[float] = None, axis: str = "z",
-                rotate: Optional[str] = None, zoom_to: Optional[float] = None) -> Camera:
-    return Camera(center=parse_center(center), width=width, axis=str(axis).lower(),
+                rotate: Optional[str] = None, zoom_to: Optional[float] = None, ndim: int = 3) -> Camera:
+    return Camera(center=parse_center(center, ndim), width=width, axis=str(axis).lower(),
                   rotate=parse_rotate(rotate), zoom_to=zoom_to)

@@ -22,7 +22,7 @@ import glob
 import math
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
@@ -55,6 +55,7 @@ class RenderOptions:
     vmax: Optional[float] = None
     jobs: int = 1
     data: bool = False
+    mu: Optional[float] = None
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -84,6 +85,9 @@ class RenderOptions:
             raise ValueError(f"--vmax {self.vmax} <= 0 needs an explicit --vmin below it (linear scale)")
         if self.cmap is not None:
             get_cmap(self.cmap)
+        if self.mu is not None and not (math.isfinite(self.mu) and 0.1 <= self.mu <= 100):
+            raise ValueError(f"--mu {self.mu} is not valid: give a mean molecular weight between 0.1 and 100 "
+                             f"(2.38 for molecular gas, 0.6 for ionised gas)")
 
     @property
     def log(self) -> bool:
@@ -169,9 +173,9 @@ def _gamma_mu(snap):
     return gamma, mu
 
 
-def particle_values(snap, quantity: str) -> np.ndarray:
+def particle_values(snap, quantity: str, mu_override: Optional[float] = None) -> np.ndarray:
     """Per-particle values of ``quantity`` in the run's units (temperature: K in physical
-    units, ``(gamma - 1) u`` = P/rho in code units)."""
+    units with the mean molecular weight ``mu_override`` or DEFAULT_MU, P/rho in code units)."""
     g = snap.gas
     if quantity in ("density", "column_density"):
         return g.rho
@@ -181,7 +185,15 @@ def particle_values(snap, quantity: str) -> np.ndarray:
         return np.sqrt(np.sum(g.vel ** 2, axis=1))
     if quantity == "temperature":
         gamma, mu = _gamma_mu(snap)
-        t = (gamma - 1.0) * g.u
+        if mu_override is not None:
+            mu = float(mu_override)
+        # T = mu m_H P / (rho k_B) for every equation of state (an isothermal or barotropic gas
+        # has no u of its own; for an adiabatic one P / rho = (gamma - 1) u)
+        if np.any(g.P > 0):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = np.where(g.rho > 0, g.P / np.where(g.rho > 0, g.rho, 1.0), 0.0)
+        else:   # no pressures written (hydro off): the ideal-gas u
+            t = (gamma - 1.0) * g.u
         if not snap.units.is_code:
             t = t * snap.units.U_v ** 2 * mu * M_PROTON / K_BOLTZMANN
         return t
@@ -204,7 +216,7 @@ def run_unit_label(units, quantity: str, surface: bool) -> str:
     return ""
 
 
-def display_units(units, quantity: str, mode: str, ndim: int):
+def display_units(units, quantity: str, mode: str, ndim: int, mu: Optional[float] = None):
     """(factor, label, second): the colour bar shows factor * map value, labelled ``label``;
     factor is 1 (maps and colour bar are in the run's units; temperature maps are in K).
     ``second`` is None or (f2, label2): a second scale on the colour bar giving f2 * shown
@@ -220,7 +232,7 @@ def display_units(units, quantity: str, mode: str, ndim: int):
     if units.is_code:
         return 1.0, f"{qname} [code units]", None
     if quantity == "temperature":
-        return 1.0, f"{qname} [K]", None
+        return 1.0, f"{qname} [K]" + ("" if mu is None else f" ($\\mu$ = {mu:g})"), None
     label = f"{qname} [{run_unit_label(units, quantity, surface)}]"
     big = units.length in ("pc", "kpc")
     if quantity in ("column_density", "density"):
@@ -241,8 +253,44 @@ def display_units(units, quantity: str, mode: str, ndim: int):
     return 1.0, label, None if same else (f2, l2)
 
 
+def periodic_images(pos: np.ndarray, h: np.ndarray, box: np.ndarray):
+    """Indices and positions of the particles plus their periodic images that reach into the
+    box: along each periodic axis (length L > 0, the box spanning [-L/2, L/2)) a particle within
+    its support H of a face is copied one period across it (corners by doing the axes in turn).
+    Returns ``(index, pos)``; without periodic axes ``(arange(N), pos)``."""
+    idx = np.arange(pos.shape[0])
+    p = pos
+    for dim in range(3):
+        L = float(box[dim])
+        if not L > 0:
+            continue
+        x = p[:, dim]
+        hh = h[idx]
+        lo = x < -0.5 * L + hh
+        hi = x > 0.5 * L - hh
+        if not (lo.any() or hi.any()):
+            continue
+        add_lo, add_hi = p[lo].copy(), p[hi].copy()
+        add_lo[:, dim] += L
+        add_hi[:, dim] -= L
+        p = np.vstack([p, add_lo, add_hi])
+        idx = np.concatenate([idx, idx[lo], idx[hi]])
+    return idx, p
+
+
 def compute_map(snap, view: View, opts: RenderOptions):
-    """The map of one snapshot: ``(image, extent_in_image_plane)`` in the run's units."""
+    """The map of one snapshot: ``(image, extent_in_image_plane)`` in the run's units. In a
+    periodic box the particles' periodic images near the faces are drawn too (no dark rims)."""
+    from sphsim.render.camera import periodic_lengths
+    g0 = snap.gas
+    # images across the faces the image plane shows (not along the line of sight: a column
+    # through the box is the box's own; not for a rotated view, which is not box-aligned)
+    inplane = (np.abs(view.e[0]) > 1 - 1e-12) | (np.abs(view.e[1]) > 1 - 1e-12)
+    idx, pos = periodic_images(g0.pos, g0.h, np.where(inplane, periodic_lengths(snap), 0.0))
+    if idx.shape[0] != g0.n:
+        g = type(g0)(**{name: getattr(g0, name)[idx] for name in g0.ARRAYS})
+        g.pos = pos
+        snap = replace(snap, gas=g)
     g = snap.gas
     u, v, d = view.project(g.pos)
     ext = view.extent
@@ -252,19 +300,37 @@ def compute_map(snap, view: View, opts: RenderOptions):
     if opts.mode == "particles":
         img, ext = particle_map(u, v, d, g.h, g.rho, ext, opts.resolution, ndim)
     elif ndim == 2:  # 2D runs: the 2D kernel gives surface density directly (any mode)
-        vals = None if q in ("column_density", "density") else particle_values(snap, q)
+        vals = None if q in ("column_density", "density") else particle_values(snap, q, opts.mu)
         img, ext = interp.project(u, v, g.h, g.mass, ext, opts.resolution, values=vals,
                                   kernel=kernel, ndim=2)
     elif opts.mode == "projection":
-        vals = None if q == "column_density" else particle_values(snap, q)
+        vals = None if q == "column_density" else particle_values(snap, q, opts.mu)
         img, ext = interp.project(u, v, g.h, g.mass, ext, opts.resolution, values=vals,
                                   kernel=kernel, ndim=3)
     else:
-        vals = None if q == "density" else particle_values(snap, q)
+        vals = None if q == "density" else particle_values(snap, q, opts.mu)
         img, ext = interp.slice_(u, v, d, g.h, g.mass, g.rho, ext, opts.resolution, values=vals,
                                  kernel=kernel, ndim=3)
     cu, cv = float(view.center @ view.e[0]), float(view.center @ view.e[1])
     ext_abs = (cu + ext[0], cu + ext[1], cv + ext[2], cv + ext[3])
+    pb = periodic_lengths(snap)
+    if np.any(pb > 0):
+        # outside a periodic box there is only more of the same gas: show the box, with sharp
+        # edges, instead of the fading images beyond its faces (image axes along box axes only)
+        ny, nx = img.shape
+        for k, (lo, hi, npx) in enumerate(((ext_abs[0], ext_abs[1], nx), (ext_abs[2], ext_abs[3], ny))):
+            ax = np.flatnonzero(np.abs(view.e[k]) > 1 - 1e-12)
+            if ax.size != 1 or not pb[ax[0]] > 0:
+                continue
+            L = float(pb[ax[0]])
+            c = lo + (np.arange(npx) + 0.5) * (hi - lo) / npx   # pixel centres along the image axis
+            out = np.abs(c) > 0.5 * L
+            if out.any():
+                img = img.copy()
+                if k == 0:
+                    img[:, out] = 0.0
+                else:
+                    img[out, :] = 0.0
     return img, ext_abs
 
 
@@ -348,6 +414,9 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     ny, nx = img.shape
     dpi = 100
     cbar_px = max(120, int(0.24 * ny)) if second is None else max(200, int(0.42 * ny))
+    vmin, vmax = limits
+    if opts.log and vmin > 0 and vmax / vmin < 4.0 and not (1e-2 <= vmin and vmax < 1e3):
+        cbar_px = int(cbar_px * 1.3)   # room for the longer "4.8 x 10^-7" tick labels
     W = nx + cbar_px
     W += W % 2
     H = ny + (ny % 2)
@@ -371,6 +440,9 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     ax.set_ylim(extent[2], extent[3])
     ax.set_axis_off()
     fs = max(8.0, ny / 45.0)
+    small = ny < 128   # too few pixels for text: the map, the scale bar and the colour bar only
+    from matplotlib import patheffects
+    halo = [patheffects.withStroke(linewidth=max(2.0, fs / 4), foreground="black")]
     # sinks
     if snap.sinks.n:
         su, sv, _ = view.project(snap.sinks.pos)
@@ -378,18 +450,23 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
         su, sv = su + cu, sv + cv
         ins = (su > extent[0]) & (su < extent[1]) & (sv > extent[2]) & (sv < extent[3])
         if np.any(ins):
-            ax.scatter(su[ins], sv[ins], s=(fs * 0.9) ** 2, marker="o", facecolors="none",
-                       edgecolors="cyan", linewidths=1.2, zorder=5)
-            ax.scatter(su[ins], sv[ins], s=4, c="cyan", zorder=6)
-    # time label and scale bar
-    txt = dict(color="white", fontsize=fs, transform=ax.transAxes)
-    ax.text(0.03, 0.96, time_label(snap.time, snap.units), va="top", ha="left", **txt)
+            ms = min(fs * 0.9, ny / 40.0)
+            lw = max(1.2, ny / 400.0)
+            ax.scatter(su[ins], sv[ins], s=ms ** 2, marker="o", facecolors="none",
+                       edgecolors="cyan", linewidths=lw, zorder=5)
+            ax.scatter(su[ins], sv[ins], s=min(4.0, ms ** 2 / 4) * lw ** 2, c="cyan", zorder=6)
+    # time label and scale bar (white with a black outline, readable on bright maps too)
+    txt = dict(color="white", fontsize=fs, transform=ax.transAxes, path_effects=halo)
+    if not small:
+        ax.text(0.03, 0.96, time_label(snap.time, snap.units), va="top", ha="left", **txt)
     L, lab = scale_bar(extent[1] - extent[0], snap.units)
     x0 = extent[0] + 0.05 * (extent[1] - extent[0])
     y0 = extent[2] + 0.05 * (extent[3] - extent[2])
-    ax.plot([x0, x0 + L], [y0, y0], color="white", lw=2, solid_capstyle="butt", zorder=7)
-    ax.text(x0 + 0.5 * L, y0 + 0.015 * (extent[3] - extent[2]), lab, color="white", fontsize=fs,
-            ha="center", va="bottom", zorder=7)
+    ax.plot([x0, x0 + L], [y0, y0], color="white", lw=max(2.0, ny / 256.0), solid_capstyle="butt", zorder=7,
+            path_effects=[patheffects.withStroke(linewidth=max(2.0, ny / 256.0) + 2, foreground="black")])
+    if not small:
+        ax.text(x0 + 0.5 * L, y0 + 0.015 * (extent[3] - extent[2]), lab, color="white", fontsize=fs,
+                ha="center", va="bottom", zorder=7, path_effects=halo)
     # colour bar
     left = 0.12 if second is None else 0.47   # room for the second scale's labels
     cax = fig.add_axes([(nx + left * cbar_px) / W, 0.08, 0.12 * cbar_px / W * (1 if second is None else 0.75),
@@ -399,17 +476,29 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     if second is not None:
         f2, label2 = second
         sec = cb.ax.secondary_yaxis("left", functions=(lambda x, f=f2: x * f, lambda x, f=f2: x / f))
-        sec.set_ylabel(label2, color="white", fontsize=_fit(label2, fs, 0.84 * H))
+        if not small:
+            sec.set_ylabel(label2, color="white", fontsize=_fit(label2, fs, 0.84 * H))
         sec.tick_params(colors="white", labelsize=fs * 0.85)
         axes.append(sec.yaxis)
-    if opts.log and vmin > 0 and vmax / vmin < 100.0:
+    if opts.log and vmin > 0 and vmax / vmin < 4.0:
+        # under a factor 4 the 1-2-5 ticks leave one label or none: linear ticks, with as many
+        # digits as it takes for their labels to differ
+        from matplotlib.ticker import FuncFormatter, MaxNLocator, NullFormatter, NullLocator
+        digits = max(1, int(math.ceil(-math.log10((vmax - vmin) / vmax))))
+        for a in axes:
+            a.set_major_locator(MaxNLocator(nbins=4, min_n_ticks=3))
+            a.set_major_formatter(FuncFormatter(lambda v, _p=None, d=digits: _tick_label(v, d=d)))
+            a.set_minor_locator(NullLocator())
+            a.set_minor_formatter(NullFormatter())
+    elif opts.log and vmin > 0 and vmax / vmin < 100.0:
         # under two decades the default log bar labels one tick or none: label 1, 2, 5 x 10^k
         from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
         for a in axes:
             a.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
             a.set_major_formatter(FuncFormatter(_tick_label))
             a.set_minor_formatter(NullFormatter())
-    cb.set_label(label, color="white", fontsize=_fit(label, fs, 0.84 * H))
+    if not small:
+        cb.set_label(label, color="white", fontsize=_fit(label, fs, 0.84 * H))
     cb.ax.tick_params(colors="white", labelsize=fs * 0.85)
     cb.outline.set_edgecolor("white")
     tmp = path + ".tmp.png"
@@ -425,15 +514,18 @@ def _fit(label: str, fs: float, room_px: float) -> float:
     return max(5.0, min(fs, room_px / (0.6 * max(n, 1)) * 72.0 / 100.0))
 
 
-def _tick_label(v, _pos=None) -> str:
-    """A colour-bar label: 0.2, 5, 200 as they are; 2 x 10^-5 in mathtext otherwise."""
+def _tick_label(v, _pos=None, d: int = 0) -> str:
+    """A colour-bar label: 0.2, 5, 200 as they are; 2 x 10^-5 in mathtext otherwise; ``d``
+    decimals of the mantissa (narrow ranges: 3.5, 4.0, 4.5 x 10^-7)."""
     if v <= 0:
         return ""
     if 1e-2 <= v < 1e3:
-        return f"{v:g}"
+        return f"{v:.{d + 2}g}" if d else f"{v:g}"
     k = int(np.floor(np.log10(v) + 1e-9))
     m = v / 10.0 ** k
-    return rf"$10^{{{k}}}$" if abs(m - 1.0) < 1e-6 else rf"${m:.0f}\times10^{{{k}}}$"
+    if d == 0 and abs(m - 1.0) < 1e-6:
+        return rf"$10^{{{k}}}$"
+    return rf"${m:.{d}f}\times10^{{{k}}}$"
 
 
 # ----------------------------------------------------------------------- rendering
@@ -473,11 +565,13 @@ def plan_render(path: str, out_dir: Optional[str], opts: RenderOptions, only: Op
     files = find_snapshots(path)
     nums = frame_numbers(files)
     first = read_snapshot(files[0])
-    cam = make_camera(opts.center, opts.width, opts.axis, opts.rotate, opts.zoom_to)
+    cam = make_camera(opts.center, opts.width, opts.axis, opts.rotate, opts.zoom_to, ndim=first.ndim)
     cam.validate(first.ndim)
     cam.setup(first)
     n = len(files)
-    factor, label, second = display_units(first.units, opts.quantity, opts.mode, first.ndim)
+    factor, label, second = display_units(first.units, opts.quantity, opts.mode, first.ndim,
+                                          mu=(opts.mu if opts.mu is not None else _gamma_mu(first)[1])
+                                          if opts.quantity == "temperature" else None)
     auto = (1e-3, 1.0)
     need_auto = (opts.vmin is None or opts.vmax is None) and limits is None
     if need_auto and (only is None or len(only) > 0):
@@ -563,11 +657,18 @@ def render_frames(plan: Plan, indices: Optional[list] = None, jobs: int = 1, pro
 STATE_FILE = "render.json"
 STATE_FORMAT = 2   # 2: colour bars in the run's units (frames without a state file predate it)
 _STATE_KEYS = ("mode", "quantity", "resolution", "width", "center", "axis", "rotate", "zoom_to", "cmap",
-               "vmin", "vmax")
+               "vmin", "vmax", "mu")
 
 
-def _state_options(opts: RenderOptions) -> dict:
-    return {k: getattr(opts, k) for k in _STATE_KEYS}
+def _state_options(opts: RenderOptions, n_frames: Optional[int] = None) -> dict:
+    """The options that decide what a frame looks like; with a schedule over the frames
+    (``--zoom-to``, ``--rotate A0:A1``) also their number, since frame k of n depends on n."""
+    st = {k: getattr(opts, k) for k in _STATE_KEYS}
+    r = opts.rotate
+    spins = r is not None and ":" in str(r) and len(set(str(r).split(":"))) > 1
+    if (opts.zoom_to is not None or spins) and n_frames is not None:
+        st["n_frames"] = int(n_frames)
+    return st
 
 
 def read_render_state(out_dir: str) -> Optional[dict]:
@@ -589,7 +690,8 @@ def _write_render_state(plan: Plan) -> None:
     path = os.path.join(plan.out_dir, STATE_FILE)
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
-        json.dump({"format": STATE_FORMAT, "options": _state_options(plan.opts), "limits": list(plan.limits)}, f,
+        json.dump({"format": STATE_FORMAT, "options": _state_options(plan.opts, len(plan.nums)),
+                   "limits": list(plan.limits)}, f,
                   indent=1)
     os.replace(tmp, path)
 
@@ -613,13 +715,16 @@ def render(path: str, out_dir: Optional[str] = None, opts: Optional[RenderOption
         nums = frame_numbers(files)
         have = [os.path.exists(frame_path(out, nm)) for nm in nums]
         st = read_render_state(out)
-        if st is not None and st["options"] == _state_options(opts):
+        if st is not None and st["options"] == _state_options(opts, len(nums)):
             limits = tuple(st["limits"])
             todo = [k for k, nm in enumerate(nums) if not have[k]
                     or (opts.data and not os.path.exists(frame_path(out, nm, "npz")))]
         elif any(have):
             if note is not None:
                 why = "other options" if st is not None else "an unknown set of options (no render.json)"
+                if st is not None and "n_frames" in st["options"] and st["options"]["n_frames"] != len(nums):
+                    why = (f"a --zoom-to/--rotate schedule over {st['options']['n_frames']} frames (the run now "
+                           f"has {len(nums)})")
                 note(f"the frames in {out} were rendered with {why}: rendering all {len(nums)} again")
             todo = None
     plan = plan_render(path, out, opts, only=todo, limits=limits)

@@ -6,12 +6,18 @@ the largest frame, should sizes differ) since yuv420p needs even width and heigh
 """
 from __future__ import annotations
 
+import math
 import os
 from typing import Optional
 
 import numpy as np
 
 from sphsim.render.frames import RenderOptions, render
+
+
+def check_fps(fps: float) -> None:
+    if not (math.isfinite(fps) and 0.1 <= fps <= 240):
+        raise ValueError(f"--fps {fps} is not valid: give a frame rate between 0.1 and 240 frames per second")
 
 
 def _even_rgb(img: np.ndarray, shape) -> np.ndarray:
@@ -31,8 +37,7 @@ def encode(frames: list[str], out: str, fps: float = 12.0) -> str:
     import imageio.v2 as iio
     if not frames:
         raise ValueError("no frames to encode")
-    if not (fps > 0):
-        raise ValueError(f"--fps {fps} is not valid: give a positive number of frames per second")
+    check_fps(fps)
     shapes = [iio.imread(f).shape[:2] for f in (frames[0], frames[-1])]
     H = max(s[0] for s in shapes)
     W = max(s[1] for s in shapes)
@@ -58,8 +63,7 @@ def make_movie(path: str, out: Optional[str] = None, fps: float = 12.0, opts: Op
     they were rendered with the same options (``frames.render``); the new ones get their
     colour limits, so the movie has one colour scale."""
     opts = opts or RenderOptions()
-    if not (fps > 0):
-        raise ValueError(f"--fps {fps} is not valid: give a positive number of frames per second")
+    check_fps(fps)
     if out is None:
         base = path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
         out = os.path.join(base, "movie.mp4")
@@ -68,5 +72,7 @@ def make_movie(path: str, out: Optional[str] = None, fps: float = 12.0, opts: Op
         os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
         if os.path.isdir(out):
             raise ValueError(f"--out '{out}' is a directory: give the MP4 file's path, e.g. {out}/movie.mp4")
+    if not out.lower().endswith(".mp4"):
+        raise ValueError(f"--out '{out}': sphsim movie writes H.264 MP4 files; give a name ending in .mp4")
     frames = render(path, frames_dir, opts, missing_only=True, progress=progress, note=note)
     return encode(frames, out, fps)

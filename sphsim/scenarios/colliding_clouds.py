@@ -32,7 +32,7 @@ class Params(ScenarioParams):
     separation: float = Field(2500.0, gt=0, description="initial centre-to-centre distance along x")
     impact_parameter: float = Field(500.0, ge=0, description="offset of the centres along y")
     relative_velocity: float = Field(0.4, ge=0, description="closing speed (run velocity unit; 0.4 au/yr = 1.9 km/s)")
-    alpha_therm: float = Field(0.3, gt=0, description="E_therm/|E_grav| of cloud 1; sets the common sound speed")
+    alpha_therm: float = Field(0.3, gt=0, description="E_therm/|E_grav| of cloud 1: u = (3/2) c_s^2 of both; isothermal and barotropic gas follow physics.eos.cs, set it from this (the run warns if they disagree)")
     beta_rot: float = Field(0.0, ge=0, description="spin of each cloud about z, E_rot/|E_grav| of that cloud")
     profile: Literal["uniform", "centrally_condensed"] = Field("uniform", description="density profile of both clouds")
     core_radius: float = Field(0.25, gt=0, description="centrally_condensed: r_core / radius")

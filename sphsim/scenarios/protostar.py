@@ -39,7 +39,7 @@ from sphsim.scenarios.base import InitialConditions, ScenarioContext, ScenarioPa
 class Params(ScenarioParams):
     mass: float = Field(1.0, gt=0, description="cloud mass (run mass unit, e.g. msun)")
     radius: float = Field(1000.0, gt=0, description="cloud radius (run length unit, e.g. au)")
-    alpha_therm: float = Field(0.3, gt=0, description="E_therm / |E_grav| (sets the isothermal sound speed)")
+    alpha_therm: float = Field(0.3, gt=0, description="E_therm / |E_grav|: u = (3/2) c_s^2; isothermal and barotropic gas follow physics.eos.cs, set it from this (the run warns if they disagree)")
     beta_rot: float = Field(0.08, ge=0, description="E_rot / |E_grav| of the solid-body rotation about z")
     profile: Literal["uniform", "centrally_condensed"] = Field(
         "uniform", description="uniform, or rho ~ 1/(1 + (r/r_core)^2)")
