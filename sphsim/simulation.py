@@ -353,7 +353,8 @@ class Simulation:
                    n_substeps=1 if self._block_info is None else self._block_info[1],
                    max_rung=0 if self._block_info is None else self._block_info[2],
                    rho_max=float(self.gas.rho.max()) if self.gas.n else 0.0,
-                   h_min=float(self.gas.h.min()) if self.gas.n else 0.0)
+                   h_min=float(self.gas.h.min()) if self.gas.n else 0.0,
+                   m_sink=float(self.sinks.mass.sum()))
         row.update(c)
         return row
 

@@ -195,6 +195,9 @@ def test_sinks_without_accretion_radius_take_the_config_radius(tmp_path):
     sim.max_steps = 3
     res = sim.run()   # the zero radius used to give a zero sink time step (exit 3 at t = 0)
     assert res.exit_code == 0 and res.steps == 3, res.message
+    from sphsim.io.diagnostics import read_diagnostics
+    d = read_diagnostics(str(tmp_path / "bh" / "diagnostics.csv"))
+    assert d["m_sink"][0] == 0.5 and d["m_sink"][-1] == pytest.approx(float(sim.sinks.mass.sum()), rel=1e-15)
     # no Velocities: the message names the dataset
     del s["Velocities"]
     bad(tmp_path, write_ic(tmp_path / "bh2.hdf5", sinks=s), "/PartType5/Velocities is missing")

@@ -165,6 +165,27 @@ def test_resume_with_a_new_snapshot_interval_keeps_time_increasing(tmp_path, cli
     np.testing.assert_allclose(k[:-1], np.round(k[:-1]), atol=1e-9)
 
 
+def test_resume_of_a_run_with_fewer_diagnostics_columns_keeps_its_columns(tmp_path, cli):
+    """A run started before a column was added (m_sink) goes on with its own header: rows
+    with more fields than the header would be dropped by CSV readers (read_diagnostics too)."""
+    cfg = f"{ROOT}/configs/evrard.yaml"
+    out = str(tmp_path / "run")
+    base = ["--quiet", "--set", "initial_conditions.n_particles=300"]
+    r = cli("run", cfg, "--out", out, *base, "--max-steps", "3")
+    assert r.returncode == 0, r.stderr
+    path = os.path.join(out, "diagnostics.csv")
+    lines = open(path).read().splitlines()
+    assert lines[0].endswith(",m_sink")
+    with open(path, "w") as f:   # as an older sphsim wrote it
+        f.write("\n".join(ln.rsplit(",", 1)[0] for ln in lines) + "\n")
+    r = cli("run", cfg, "--out", out, *base, "--resume", "--max-steps", "6")
+    assert r.returncode == 0, r.stderr
+    rows = open(path).read().splitlines()
+    assert all(len(x.split(",")) == len(rows[0].split(",")) for x in rows)
+    d = read_diagnostics(path)
+    assert "m_sink" not in d and list(d["step"]) == list(range(7))
+
+
 def test_resume_of_a_run_that_predates_a_key_continues_as_it_started(tmp_path, cli):
     """A run made before integrator.predict existed (its config.yaml lacks the key) resumes
     with the legacy value (no prediction) and ends bitwise on the uninterrupted such run."""

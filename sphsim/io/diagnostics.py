@@ -3,7 +3,8 @@
 Columns (INTERFACE.md order, more may follow):
 step,time,dt,n_gas,n_sink,mass,e_kin,e_therm,e_pot,e_tot,px,py,pz,lx,ly,lz,wall_s, then
 energy_error (|E - E0| / |E0|, E0 at step 0), n_active (particle updates in the step),
-rho_max, h_min, n_substeps and max_rung (individual time steps: substeps in the block, deepest rung).
+rho_max, h_min, n_substeps and max_rung (individual time steps: substeps in the block, deepest rung),
+m_sink (the mass in sinks). A resumed run keeps the columns its file started with.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from numba import njit
 
 COLUMNS = ["step", "time", "dt", "n_gas", "n_sink", "mass", "e_kin", "e_therm", "e_pot", "e_tot",
            "px", "py", "pz", "lx", "ly", "lz", "wall_s", "energy_error", "n_active", "rho_max", "h_min",
-           "n_substeps", "max_rung"]
+           "n_substeps", "max_rung", "m_sink"]
 
 
 @njit(cache=True)
@@ -79,6 +80,7 @@ class DiagnosticsWriter:
 
     def __init__(self, path: str, resume_step: int | None = None):
         self.path = path
+        self.columns = list(COLUMNS)
         if resume_step is None or not os.path.exists(path):
             with open(path, "w") as f:
                 f.write(",".join(COLUMNS) + "\n")
@@ -86,6 +88,9 @@ class DiagnosticsWriter:
             with open(path) as f:
                 lines = f.readlines()
             keep = [lines[0]]
+            # a run started by an older sphsim goes on with its own columns (a row with more
+            # fields than the header would be dropped by every CSV reader)
+            self.columns = [c for c in lines[0].strip().split(",") if c]
             for ln in lines[1:]:
                 if not ln.endswith("\n"):
                     break  # a torn last line from a killed process
@@ -104,7 +109,7 @@ class DiagnosticsWriter:
 
     def write(self, row: dict) -> None:
         vals = []
-        for c in COLUMNS:
+        for c in self.columns:
             v = row.get(c, "")
             if isinstance(v, (int, np.integer)):
                 vals.append(str(int(v)))

@@ -11,7 +11,7 @@ Run directory (DIR/diagnostics.csv, columns per INTERFACE.md), written to DIR/pl
   ``n_substeps``, ``max_rung``, ``n_active``) the block length and the deepest rung's step
   dt / 2^max_rung, and below it the particle updates per block against n_gas x substeps
   (what updating every particle at every substep would cost);
-* ``sinks.png`` n_sink vs time.
+* ``sinks.png`` n_sink and the mass in sinks (m_sink) vs time.
 
 Axes carry the run's units, read from DIR/config.yaml (``units``; "code units" for G = 1).
 
@@ -132,7 +132,8 @@ def plot_diagnostics(csv_path: str, out_dir: str, units=None) -> list[str]:
     for k, style in (("e_kin", "-"), ("e_therm", "-"), ("e_pot", "-"), ("e_tot", "k-")):
         a0.plot(t, d[k], style, label=k)
     a0.set_ylabel(_ulab("energy", units, "energy"))
-    a0.legend(loc="best", fontsize=8)
+    # beside the curves, not over them
+    a0.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
     a1.semilogy(t, _pos(err["energy"]))
     a1.set_ylabel("|E - E0| / |E0|")
     a1.set_xlabel(tlab)
@@ -150,10 +151,21 @@ def plot_diagnostics(csv_path: str, out_dir: str, units=None) -> list[str]:
         pngs.append(_save(plt, fig, os.path.join(out_dir, "momentum.png")))
     pngs.append(_plot_timesteps(d, t, tlab, units, out_dir))
     if "n_sink" in d:
-        plt, fig, (a0,) = _fig(1)
-        a0.step(t, d["n_sink"], where="post")
-        a0.set_ylabel("number of sinks")
-        a0.set_xlabel(tlab)
+        from matplotlib.ticker import MaxNLocator
+        has_m = "m_sink" in d
+        plt, fig, axs = _fig(2 if has_m else 1)
+        axs[0].step(t, d["n_sink"], where="post")
+        axs[0].set_ylabel("number of sinks")
+        axs[0].yaxis.set_major_locator(MaxNLocator(integer=True))
+        axs[0].set_ylim(bottom=0)
+        if has_m:
+            axs[1].step(t, d["m_sink"], where="post", label="in sinks")
+            if "mass" in d:
+                axs[1].plot(t, d["mass"], "k--", lw=0.8, label="total (gas + sinks)")
+            axs[1].set_ylabel(_ulab("mass", units, "mass"))
+            axs[1].set_ylim(bottom=0)
+            axs[1].legend(loc="upper left", fontsize=8, framealpha=0.8)
+        axs[-1].set_xlabel(tlab)
         pngs.append(_save(plt, fig, os.path.join(out_dir, "sinks.png")))
     return pngs
 
