@@ -588,3 +588,16 @@ def test_zoom_schedule_is_rendered_again_when_the_run_grows(tmp_path):
     assert "schedule over 3 frames" in r.output
     w = [float(np.diff(np.load(d / "frames" / f"frame_{k:04d}.npz")["extent"][:2])[0]) for k in range(4)]
     assert np.all(np.diff(w) < 0) and w[-1] == pytest.approx(1.0), w
+
+
+def test_axes_names_follow_the_view_and_the_option_renders(tmp_path):
+    from sphsim.render.camera import View
+    from sphsim.render.frames import axis_names
+    for axis, names in (("z", ["x", "y"]), ("y", ["x", "z"]), ("x", ["y", "z"])):
+        assert axis_names(View(np.zeros(3), 1.0, 1.0, basis(axis))) == names
+    assert axis_names(View(np.zeros(3), 1.0, 1.0, basis("z", 30.0))) == ["u", "y"]
+    d = make_run(tmp_path, n_snap=1, n=300)
+    r = runner.invoke(app, ["render", str(d), "--resolution", "128", "--axes", "--axis", "y"])
+    assert r.exit_code == 0, r.output
+    import json
+    assert json.load(open(d / "frames" / "render.json"))["options"]["axes"] is True

@@ -12,7 +12,8 @@ scale bar, time label and sink markers.
 * Colour limits are the same for every frame of a run (no flicker): unless given, they come
   from a sample of snapshots that always includes the first and the last (at most 5, evenly
   spaced): vmax = the largest 99.9th percentile and vmin = the smallest 1st percentile of
-  the positive pixels, floored at vmax * 1e-4 (particles mode: the min and max particle
+  the positive pixels, floored at vmax * 1e-4 and then lowered by 8% of the log range, so
+  gas at the floor is not the black of empty space (particles mode: the min and max particle
   density). The scale is logarithmic unless ``--vmin`` is <= 0.
 * ``--jobs N`` renders frames in N processes (each running Numba with cores/N threads).
 """
@@ -56,6 +57,7 @@ class RenderOptions:
     jobs: int = 1
     data: bool = False
     mu: Optional[float] = None
+    axes: bool = False
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -356,6 +358,10 @@ def auto_limits(maps_and_snaps, opts: RenderOptions, factor: float):
     vmin = max(vmin, vmax * 1e-4)
     if not vmax > vmin * (1 + 1e-3):   # (nearly) uniform map: centre it in a factor-4 range
         vmin, vmax = vmax / 2.0, vmax * 2.0
+    elif opts.mode != "particles":
+        # 8% of the (log) range below the 1st percentile, so that gas at the floor (the
+        # undisturbed side of a shock tube) is a dark colour, not the black of empty space
+        vmin = vmin * (vmin / vmax) ** 0.08
     return vmin, vmax
 
 
@@ -439,6 +445,8 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])
     ax.set_axis_off()
+    if opts.axes:
+        _draw_axes(ax, opts, view, snap.units, ny)
     fs = max(8.0, ny / 45.0)
     small = ny < 128   # too few pixels for text: the map, the scale bar and the colour bar only
     from matplotlib import patheffects
@@ -462,9 +470,10 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     L, lab = scale_bar(extent[1] - extent[0], snap.units)
     x0 = extent[0] + 0.05 * (extent[1] - extent[0])
     y0 = extent[2] + 0.05 * (extent[3] - extent[2])
-    ax.plot([x0, x0 + L], [y0, y0], color="white", lw=max(2.0, ny / 256.0), solid_capstyle="butt", zorder=7,
-            path_effects=[patheffects.withStroke(linewidth=max(2.0, ny / 256.0) + 2, foreground="black")])
-    if not small:
+    if not opts.axes:   # (coordinate axes replace the scale bar)
+        ax.plot([x0, x0 + L], [y0, y0], color="white", lw=max(2.0, ny / 256.0), solid_capstyle="butt", zorder=7,
+                path_effects=[patheffects.withStroke(linewidth=max(2.0, ny / 256.0) + 2, foreground="black")])
+    if not small and not opts.axes:
         ax.text(x0 + 0.5 * L, y0 + 0.015 * (extent[3] - extent[2]), lab, color="white", fontsize=fs,
                 ha="center", va="bottom", zorder=7, path_effects=halo)
     # colour bar
@@ -505,6 +514,45 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     fig.savefig(tmp, dpi=dpi, facecolor="black")
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def axis_names(view: View) -> list:
+    """Names of the image's horizontal and vertical directions: the world axis each is along
+    ('-y' if reversed), or 'u' / 'v' for a rotated view."""
+    out = []
+    for k in (0, 1):
+        e = view.e[k]
+        i = int(np.argmax(np.abs(e)))
+        out.append(("-" if e[i] < 0 else "") + "xyz"[i] if abs(abs(e[i]) - 1) < 1e-12 else "uv"[k])
+    return out
+
+
+def _draw_axes(ax, opts: RenderOptions, view: View, units, ny: int) -> None:
+    """Coordinate axes inside the map (``--axes``): ticks and labels in the run's length unit
+    along the image's two directions (x, y for --axis z; x, z for y; y, z for x; u, v when
+    rotated), white with a black outline, so the frame keeps its size."""
+    from matplotlib import patheffects
+    from matplotlib.ticker import MaxNLocator
+    lab = axis_names(view)
+    unit = "code units" if units.is_code else units.length
+    fs = max(7.0, ny / 60.0)
+    halo = [patheffects.withStroke(linewidth=2.0, foreground="black")]
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    wx, wy = x1 - x0, y1 - y0
+    tl = 0.015 * min(wx, wy / max(wy / wx, 1e-9)) if wx > 0 else 0.0
+    line = dict(color="white", lw=1.0, zorder=8, path_effects=[patheffects.withStroke(linewidth=2.5, foreground="black")])
+    txt = dict(color="white", fontsize=fs, zorder=8, path_effects=halo)
+    for v in MaxNLocator(nbins=6).tick_values(x0, x1):
+        if x0 + 0.12 * wx < v < x1 - 0.06 * wx:   # clear of the corners and the y labels
+            ax.plot([v, v], [y0, y0 + 0.02 * wy], **line)
+            ax.text(v, y0 + 0.03 * wy, f"{v:g}", ha="center", va="bottom", **txt)
+    for v in MaxNLocator(nbins=6).tick_values(y0, y1):
+        if y0 + 0.12 * wy < v < y1 - 0.1 * wy:   # clear of the scale bar and the time label
+            ax.plot([x0, x0 + 0.02 * wx], [v, v], **line)
+            ax.text(x0 + 0.03 * wx, v, f"{v:g}", ha="left", va="center", **txt)
+    ax.text(0.5, 0.085, f"{lab[0]} [{unit}]", ha="center", va="bottom", transform=ax.transAxes, **txt)
+    ax.text(0.11, 0.5, f"{lab[1]} [{unit}]", ha="left", va="center", rotation=90, transform=ax.transAxes, **txt)
 
 
 def _fit(label: str, fs: float, room_px: float) -> float:
@@ -657,7 +705,7 @@ def render_frames(plan: Plan, indices: Optional[list] = None, jobs: int = 1, pro
 STATE_FILE = "render.json"
 STATE_FORMAT = 2   # 2: colour bars in the run's units (frames without a state file predate it)
 _STATE_KEYS = ("mode", "quantity", "resolution", "width", "center", "axis", "rotate", "zoom_to", "cmap",
-               "vmin", "vmax", "mu")
+               "vmin", "vmax", "mu", "axes")
 
 
 def _state_options(opts: RenderOptions, n_frames: Optional[int] = None) -> dict:
