@@ -356,12 +356,40 @@ def parse_set(items: list[str] | None) -> dict:
     return out
 
 
+class _DuplicateKey(yaml.YAMLError):
+    def __init__(self, key, first, again):
+        super().__init__(f"key '{key}' appears twice (lines {first + 1} and {again + 1})")
+        self.problem, self.problem_mark = f"key '{key}' appears twice (line {first + 1} and here)", None
+        self.key, self.first, self.again = key, first, again
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a mapping with the same key twice (PyYAML keeps the last one
+    silently, so a second `physics:` block would replace the first without a word)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = {}
+        for k, _ in node.value:
+            key = self.construct_object(k, deep=deep)
+            try:
+                hash(key)
+            except TypeError:
+                continue
+            if key in seen:
+                raise _DuplicateKey(key, seen[key], k.start_mark.line)
+            seen[key] = k.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_yaml(path: str) -> dict:
     if not os.path.exists(path):
         raise ConfigError(f"config file '{path}' does not exist: check the path (configs/ holds the built-in scenes)")
     try:
         with open(path) as f:
-            raw = yaml.safe_load(f)
+            raw = yaml.load(f, Loader=_UniqueKeyLoader)
+    except _DuplicateKey as e:
+        raise ConfigError(f"config file '{path}': key '{e.key}' appears twice in one mapping (lines {e.first + 1} "
+                          f"and {e.again + 1}); YAML would keep only the second silently: merge the two into one")
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

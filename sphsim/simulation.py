@@ -899,6 +899,11 @@ class Simulation:
                 self.log(f"warning: {k} of {self.gas.n} gas particles already exceed physics.sinks.density_threshold "
                          f"= {thr:g} at the start (max density {self.gas.rho.max():.4g}); sinks may form at once "
                          f"wherever the other checks pass: raise the threshold above the initial densities")
+        nn = float(self.cfg["physics"]["hydro"]["n_neighbours"])
+        if self.hydro and 0 < self.gas.n < nn:
+            self.log(f"warning: {self.gas.n} gas particles are fewer than physics.hydro.n_neighbours = {nn:g}: every "
+                     f"smoothing length spans the whole cloud (densities and pressures are those of one smeared "
+                     f"blob); use more particles or fewer neighbours")
         e = self.cfg["physics"]["eos"]
         ic = self.cfg["initial_conditions"]
         if (self.hydro and e["type"] in ("isothermal", "barotropic") and "alpha_therm" in ic and self.gas.n

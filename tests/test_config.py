@@ -203,3 +203,13 @@ def test_sweep_over_a_key_without_effect_is_bad_input(tmp_path, cli):
 def test_units_value_error_says_what_to_write():
     with pytest.raises(ConfigError, match=r"write `code`.*\{length: au, mass: msun, time: yr\}.*got 'cgs'"):
         resolve(yaml.safe_load(GOOD), parse_set(["units=cgs"]))
+
+
+def test_duplicate_yaml_keys_are_bad_input(tmp_path):
+    """PyYAML keeps the last of two equal keys silently: a second physics: block replaced the first."""
+    path = write_yaml(tmp_path / "d.yaml", GOOD + "physics: {hydro: {n_neighbours: 40}}\n")
+    with pytest.raises(ConfigError, match=r"key 'physics' appears twice in one mapping \(lines 4 and 6\)"):
+        load_config(path)
+    path = write_yaml(tmp_path / "e.yaml", GOOD.replace("{method: direct}", "{method: direct, method: tree}"))
+    with pytest.raises(ConfigError, match="key 'method' appears twice"):
+        load_config(path)

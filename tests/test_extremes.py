@@ -151,6 +151,8 @@ def test_few_particles(tmp_path, n):
     assert np.all(s.gas.rho > 0) and np.all(s.gas.h > 0)
     if n == 1:  # a lone particle feels nothing and stays put
         assert np.allclose(s.gas.vel, 0.0) and np.allclose(s.gas.pos, 0.0, atol=1e-12)
+    log = open(os.path.join(out, "log.txt")).read()
+    assert (f"{n} gas particles are fewer than physics.hydro.n_neighbours = 40" in log) == (n < 40)
 
 
 # ----------------------------------------------------------------------------- scenario: file
