@@ -44,7 +44,7 @@ def test_registry_lists_every_generator():
     names = set(all_scenarios())
     assert set(STATED_MASS) <= names
     for name, sc in all_scenarios().items():
-        assert sc.description and sc.category in ("astro", "test")
+        assert sc.description and sc.category in ("astro", "test", "input")
         for key, f in sc.params.model_fields.items():
             assert f.description, f"{name}.{key} has no description"
 

@@ -178,7 +178,7 @@ def _convert(snap, units, path: str, notes: list) -> float:
 
 
 @register("file", "start from an HDF5 snapshot (an earlier run's, or a GADGET/SWIFT-style file): "
-                  "gas and sinks, converted to the run's units", Params)
+                  "gas and sinks, converted to the run's units", Params, category="input")
 def generate(p: Params, ctx: ScenarioContext) -> InitialConditions:
     from sphsim.io.snapshot import read_snapshot  # I/O at the edge: scenario loading
     if not p.path:
