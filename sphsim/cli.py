@@ -62,6 +62,11 @@ def run(config: str = typer.Argument(..., help="scenario YAML file, e.g. configs
     except ConfigError as e:
         fail(str(e))
     res = sim.run()
+    try:   # the results are written: a Ctrl-C from here on must not turn the exit status into -2
+        import signal
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:
+        pass   # not the main thread
     if res.exit_code in (2, 3):
         typer.echo(f"error: {res.message}", err=True)
     raise typer.Exit(res.exit_code)
