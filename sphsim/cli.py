@@ -32,16 +32,14 @@ def run(config: str = typer.Argument(..., help="scenario YAML file, e.g. configs
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar or log lines"),
         from_: Optional[str] = typer.Option(None, "--from", help="start from this snapshot (an earlier run's, e.g. "
                                             "after an exit 3, or a GADGET/SWIFT file) with CONFIG's physics, at "
-                                            "the snapshot's time")):
+                                            "the snapshot's time (with --resume: the run started so)")):
     """Run a scenario."""
     from sphsim.config import ConfigError, load_config
     if max_steps is not None and max_steps < 0:
         fail("--max-steps must be >= 0")
     if resume and overwrite:
         fail("--resume continues the run in --out and --overwrite replaces it: give one of them")
-    if from_ is not None and resume:
-        fail("--from starts a new run from a snapshot and --resume continues the run in --out: give one of them")
-    if from_ is not None and not os.path.isfile(from_):
+    if from_ is not None and not os.path.isfile(from_) and not resume:
         fail(f"--from '{from_}' is not a file: give a snapshot, e.g. runs/NAME/snapshots/snapshot_0003.hdf5")
     try:
         cfg = load_config(config, set_, from_snapshot=from_)
@@ -53,7 +51,7 @@ def run(config: str = typer.Argument(..., help="scenario YAML file, e.g. configs
             from sphsim.config import unused_keys
             for w in unused_keys(config, set_, cfg):
                 typer.echo("warning: " + w)
-            if from_ is not None:
+            if from_ is not None and not resume:
                 typer.echo(f"note: starting from '{from_}' (scenario file) instead of the config's initial conditions")
         outdir = out or os.path.join("runs", os.path.splitext(os.path.basename(config))[0])
         from sphsim.simulation import Simulation

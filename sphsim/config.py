@@ -443,7 +443,8 @@ def resolve(raw: dict, overrides: dict | None = None, source: str = "config") ->
 
 
 # which equations of state read which physics.eos key (sphsim/physics/eos.py)
-EOS_KEYS = {"K": ("polytropic",), "cs": ("isothermal", "barotropic"), "rho_crit": ("barotropic",),
+EOS_KEYS = {"K": ("polytropic",), "cs": ("isothermal", "barotropic"),
+            "rho_crit": ("barotropic", "isothermal"),   # isothermal: the zero of e_therm (cs^2 ln(rho/rho_crit))
             "gamma": ("adiabatic", "polytropic", "barotropic")}
 
 
@@ -459,8 +460,12 @@ def unused_key(key: str, cfg: dict) -> Optional[str]:
         if t not in EOS_KEYS[parts[2]]:
             return (f"{key} has no effect with physics.eos.type {t} (it is read by "
                     f"{' and '.join(EOS_KEYS[parts[2]])})")
-    for mod in ("gravity", "sinks"):
-        if parts[:2] == ["physics", mod] and len(parts) == 3 and parts[2] != "enabled" and not ph[mod]["enabled"]:
+    # keys a switched-off module's neighbours still read: the hydro tree's leaf size, the sink
+    # checks' softening (sinks on, gravity off), the radius given to file sinks without one
+    still_read = {"leaf_size"} | ({"softening", "adaptive_softening"} if ph["sinks"]["enabled"] else set())
+    for mod, keep in (("gravity", still_read), ("sinks", {"accretion_radius"})):
+        if (parts[:2] == ["physics", mod] and len(parts) == 3 and parts[2] != "enabled" and parts[2] not in keep
+                and not ph[mod]["enabled"]):
             return f"{key} has no effect: physics.{mod}.enabled is false"
     if key in ("physics.viscosity.alpha_min", "physics.viscosity.alpha_max") and not ph["viscosity"]["time_dependent"]:
         return f"{key} has no effect: physics.viscosity.time_dependent is false"

@@ -72,15 +72,21 @@ class Simulation:
         self.tdep_alpha = cfg["physics"]["viscosity"]["time_dependent"]
         self.individual = cfg["integrator"]["timesteps"] == "individual"
         v = cfg["physics"]["viscosity"]
+        # (conductivity diffuses u, which only an adiabatic gas has)
         self.courant = integrate.courant_number(cfg["integrator"]["courant"], v["alpha"], v["alpha_max"],
-                                                v["time_dependent"], v["conductivity"])
+                                                v["time_dependent"], v["conductivity"] if self.adiabatic else 0.0)
         self._block_info = None
-        self._prepare_dir(resume, overwrite)
-        self._logf = open(os.path.join(outdir, "log.txt"), "a")
         if resume:
+            self._prepare_dir(resume, overwrite)
+            self._logf = open(os.path.join(outdir, "log.txt"), "a")
             self._restore()
         else:
+            # the initial conditions first: a start that fails on them (exit 2) must not have
+            # replaced the run in --out (--overwrite), nor the file it was to start from
+            self._check_fresh_dir(overwrite)
             self._initialise()
+            self._prepare_dir(resume, overwrite)
+            self._logf = open(os.path.join(outdir, "log.txt"), "a")
         self.forces = ForceCalculator(cfg, self.G, self.box)
         if getattr(self, "_no_stored_curl", False):
             self.forces.stored_balsara = False
@@ -97,6 +103,14 @@ class Simulation:
         if self.log_stdout and echo:
             print(msg, file=sys.stderr if self.progress else sys.stdout, flush=True)
 
+    def _holds_run(self) -> bool:
+        return any(os.path.isdir(p) and any(os.scandir(p)) for p in (self.snap_dir, self.ckpt_dir))
+
+    def _check_fresh_dir(self, overwrite: bool) -> None:
+        if self._holds_run() and not overwrite:
+            raise ConfigError(f"output directory '{self.outdir}' already holds a run; use --resume to continue it, "
+                              f"--overwrite to replace it, or --out to choose another directory")
+
     def _prepare_dir(self, resume: bool, overwrite: bool) -> None:
         d = self.outdir
         # a run is there once it wrote a snapshot or a checkpoint; a start that failed on its
@@ -112,6 +126,11 @@ class Simulation:
                 self.config_yaml = dump_yaml(self.cfg)
                 self.phash = physics_hash(self.cfg)
             key = resume_mismatch(old, self.cfg)
+            if key is not None and (old or {}).get("scenario") == "file" and self.cfg["scenario"] != "file":
+                raise ConfigError(f"--resume: the run in '{d}' started from a file (scenario file, e.g. with --from), "
+                                  f"not from this config's initial conditions: resume it with the --from it started "
+                                  f"with, or with its own config: sphsim run {os.path.join(d, 'config.yaml')} --out "
+                                  f"{d} --resume")
             if key is not None:
                 raise ConfigError(f"--resume: key '{key}' differs from the run in '{d}' "
                                   f"(was {self._get(old, key)!r}, now {self._get(self.cfg, key)!r}); only time.t_end "
@@ -453,11 +472,18 @@ class Simulation:
                     and 0.3 * g.u[i] / -g.dudt[i] <= dts[i] * (1 + 1e-12) else "the acceleration criterion")
             where = (f"gas particle id {int(g.ids[i])} ({crit}: h = {g.h[i]:.3g}, rho = {g.rho[i]:.3g}, "
                      f"v_sig = {g.vsig[i]:.3g}, |a| = {a:.3g})")
-            sink_fix = ("lower physics.sinks.density_threshold so that collapsing gas becomes a sink sooner"
-                        if self.sinks_on else "enable sinks (physics.sinks.enabled) for collapsing gas")
-            fix = (sink_fix[0].upper() + sink_fix[1:] + ", or increase physics.gravity.softening"
-                   + (", or check physics.external_potential" if crit == "the acceleration criterion"
-                      and self.forces.ext is not None else ""))
+            if self.forces.gravity:
+                sink_fix = ("lower physics.sinks.density_threshold so that collapsing gas becomes a sink sooner"
+                            if self.sinks_on else "enable sinks (physics.sinks.enabled) for collapsing gas")
+                fix = (sink_fix[0].upper() + sink_fix[1:] + ", or increase physics.gravity.softening"
+                       + (", or check physics.external_potential" if crit == "the acceleration criterion"
+                          and self.forces.ext is not None else ""))
+            elif crit == "the acceleration criterion" and self.forces.ext is not None:
+                fix = "Check physics.external_potential (its acceleration sets the step)"
+            else:
+                fix = ("The gas itself sets this step (no gravity): use fewer particles (larger h), a larger "
+                       "integrator.courant if accuracy allows, or a shorter time.t_end; check the initial "
+                       "conditions for very hot or fast gas")
             best = (float(dts[i]), where, fix)
         if self.sinks.n:
             st = integrate.sink_timesteps(self.sinks, ic["eta_accel"])
@@ -467,7 +493,9 @@ class Simulation:
                 best = (float(st[k]), f"sink id {int(self.sinks.ids[k])} (its acceleration criterion, "
                         f"sqrt(eta_accel r_acc / |a|): r_acc = {self.sinks.racc[k]:.3g}, |a| = {a:.3g})",
                         "Raise physics.sinks.accretion_radius (the sink step's length), or let close sinks "
-                        "merge (physics.sinks.merge: true)")
+                        "merge (physics.sinks.merge: true)" if self.sinks_on else
+                        "The sinks of the initial conditions keep their own AccretionRadius (the sink step's "
+                        "length): give them larger radii in the file")
         return best[1], best[2]
 
     def do_step(self, dt: float) -> None:
@@ -892,7 +920,8 @@ class Simulation:
     def _initial_warnings(self) -> None:
         """Settings that run, but probably not as meant (checked once, on the initial state)."""
         sk = self.cfg["physics"]["sinks"]
-        if self.sinks_on and self.gas.n:
+        if self.sinks_on and self.gas.n and self.cfg["scenario"] != "file":
+            # (not for a file start: a collapse continued from a snapshot has such gas by design)
             thr = float(sk["density_threshold"])
             k = int(np.count_nonzero(self.gas.rho > thr))
             if k:

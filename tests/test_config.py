@@ -169,7 +169,7 @@ def test_file_start_time_that_cannot_run_exit2(tmp_path, cli, t0, needle):
     (["physics.eos.type=isothermal", "physics.eos.gamma=1.4"], "physics.eos.gamma", "physics.eos.type isothermal"),
     (["physics.eos.type=adiabatic", "physics.eos.cs=2"], "physics.eos.cs", "isothermal and barotropic"),
     (["physics.gravity.enabled=false", "physics.gravity.theta=0.3"], "physics.gravity.theta", "gravity.enabled is false"),
-    (["physics.sinks.accretion_radius=0.1"], "physics.sinks.accretion_radius", "sinks.enabled is false"),
+    (["physics.sinks.density_threshold=0.1"], "physics.sinks.density_threshold", "sinks.enabled is false"),
     (["physics.viscosity.alpha_max=2"], "physics.viscosity.alpha_max", "time_dependent is false"),
     (["integrator.max_rungs=5"], "integrator.max_rungs", "timesteps global"),
 ])

@@ -132,7 +132,7 @@ def test_code_units_and_physical_units_do_not_mix(tmp_path):
     bad(tmp_path, p, "cannot be converted", "units: {length: au, mass: msun, time: yr}")
     # an sphsim code-unit snapshot into a physical run
     code = {"Unit length in cgs (U_L)": 1.0, "Unit mass in cgs (U_M)": 1.0, "Unit time in cgs (U_t)": 1.0}
-    p2 = write_ic(tmp_path / "code.hdf5", units=code)
+    p2 = write_ic(tmp_path / "code.hdf5", units=code, header={"Code": np.bytes_("sphsim")})   # as sphsim wrote it
     bad(tmp_path, p2, "code units", "units: code", units="{length: au, mass: msun, time: yr}")
 
 
@@ -268,4 +268,72 @@ def test_a_crawling_run_names_what_sets_its_step(tmp_path, monkeypatch):
     assert sim.run().exit_code == 0
     log = open(tmp_path / "crawl" / "log.txt").read()
     assert "warning: at the pace so far" in log and "set by sink id 1000000" in log, log
-    assert "physics.sinks.accretion_radius" in log
+    assert "give them larger radii in the file" in log   # (sinks are off: the config radius does not apply)
+
+
+def test_overwrite_with_a_bad_start_keeps_the_run(tmp_path):
+    """--overwrite replaces a run only once the new start is valid: a --from file that cannot be
+    read used to leave the old run's snapshots and checkpoints deleted (and a --from snapshot
+    inside --out was deleted before it was read)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg = os.path.join(root, "configs", "evrard.yaml")
+    out = str(tmp_path / "run")
+    base = ["--quiet", "--set", "initial_conditions.n_particles=300"]
+    assert run_cli("run", cfg, "--out", out, *base, "--max-steps", "2", env=ENV).returncode == 0
+    before = sorted(os.listdir(os.path.join(out, "snapshots"))) + sorted(os.listdir(os.path.join(out, "checkpoints")))
+    (tmp_path / "notes.txt").write_text("not a snapshot")
+    r = run_cli("run", cfg, "--out", out, *base, "--overwrite", "--from", str(tmp_path / "notes.txt"), env=ENV)
+    assert r.returncode == 2
+    after = sorted(os.listdir(os.path.join(out, "snapshots"))) + sorted(os.listdir(os.path.join(out, "checkpoints")))
+    assert after == before and before
+    # starting over from its own snapshot, in place: read first, then replaced
+    snap = os.path.join(out, "snapshots", "snapshot_0001.hdf5")
+    r = run_cli("run", cfg, "--out", out, *base, "--overwrite", "--from", snap, "--max-steps", "1", env=ENV)
+    assert r.returncode == 0, r.stderr[-2000:]
+    # and the run started with --from resumes with the same command plus --resume
+    r = run_cli("run", cfg, "--out", out, *base, "--from", snap, "--resume", "--max-steps", "3", env=ENV)
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = run_cli("run", cfg, "--out", out, *base, "--resume", env=ENV)
+    assert r.returncode == 2 and "config.yaml --out" in r.stderr, r.stderr
+
+
+def test_swift_style_array_attributes_are_read(tmp_path):
+    """SWIFT writes every attribute as a 1-element array (and BoxSize as 3 lengths)."""
+    au = {"Unit length in cgs (U_L)": np.array([LENGTH["au"]]), "Unit mass in cgs (U_M)": np.array([MASS["msun"]]),
+          "Unit time in cgs (U_t)": np.array([TIME["yr"]])}
+    p = write_ic(tmp_path / "sw.hdf5", units=au, header={"Time": np.array([0.0]), "Redshift": np.array([0.0]),
+                                                          "Dimension": np.array([3]), "BoxSize": np.array([4.0, 4.0, 4.0])})
+    sim = start(tmp_path, p, units="{length: au, mass: msun, time: yr}")
+    assert sim.gas.n == N and sim.t == 0.0
+
+
+def test_two_dimensional_snapshot_into_a_3d_run_stops(tmp_path):
+    p = write_ic(tmp_path / "d2.hdf5", coords=np.column_stack([sphere(N)[:, :2], np.zeros(N)]),
+                 header={"Dimension": 2})
+    bad(tmp_path, p, "2D snapshot", "dimensions: 2")
+
+
+def test_a_cgs_run_restarts_from_its_own_snapshot(tmp_path):
+    """Unit factors of 1 are code units in sphsim's files only when they say so: a cgs run's
+    snapshot used to read back as code units, and its --from restart was refused."""
+    from sphsim.io.snapshot import write_snapshot
+    from sphsim.state import ParticleState
+    from sphsim.units import make_units
+    cgs = make_units({"length": "cm", "mass": "g", "time": "s"})
+    x = sphere(N)
+    g = ParticleState.from_arrays(x, np.zeros_like(x), np.full(N, 1.0 / N), u=np.full(N, 0.05))
+    write_snapshot(str(tmp_path / "c.hdf5"), 0.0, g, None, cgs, 3, "test", "cubic_spline", "")
+    s = read_snapshot(str(tmp_path / "c.hdf5"))
+    assert not s.units.is_code and s.units.length == "cm"
+    sim = start(tmp_path, str(tmp_path / "c.hdf5"), units="{length: cm, mass: g, time: s}")
+    np.testing.assert_array_equal(sim.gas.pos, x)
+    write_snapshot(str(tmp_path / "k.hdf5"), 0.0, g, None, make_units("code"), 3, "test", "cubic_spline", "")
+    assert read_snapshot(str(tmp_path / "k.hdf5")).units.is_code
+
+
+def test_accretion_radius_matters_for_file_sinks_with_sinks_off(tmp_path):
+    from sphsim.config import unused_key
+    cfg = cfg_for(tmp_path, "x.hdf5", sets=["physics.sinks.accretion_radius=5"])
+    assert unused_key("physics.sinks.accretion_radius", cfg) is None
+    assert "sinks.enabled is false" in unused_key("physics.sinks.density_threshold", cfg)
+    assert unused_key("physics.gravity.leaf_size", cfg_for(tmp_path, "x.hdf5", sets=["physics.gravity.enabled=false"])) is None

@@ -100,6 +100,8 @@ def write_snapshot(path: str, time: float, gas: ParticleState, sinks: Optional[S
         un.attrs["Unit time in cgs (U_t)"] = float(units.U_t)
         un.attrs["Unit current in cgs (U_I)"] = 1.0
         un.attrs["Unit temperature in cgs (U_T)"] = 1.0
+        # factors of 1 mean code units (G = 1) or cgs: say which
+        un.attrs["Unit system"] = _b("code" if units.is_code else f"{units.length}/{units.mass}/{units.time}")
         # the same factors under the GADGET / OWLS names that pynbody's GadgetHDF reader and
         # yt's ``unit_base`` look for (see ``yt_load_kwargs``)
         for k, v in gadget_unit_attrs(units).items():
@@ -217,6 +219,13 @@ def yt_load_kwargs(path: str) -> dict:
     return kw
 
 
+def _num(v) -> float:
+    """An attribute as a float: a scalar, or the first entry of an array (SWIFT writes every
+    attribute as a 1-element array, and BoxSize as three lengths)."""
+    a = np.asarray(v, dtype=np.float64).ravel()
+    return float(a[0]) if a.size else 0.0
+
+
 def _attr_str(v) -> str:
     if isinstance(v, bytes):
         return v.decode()
@@ -309,20 +318,26 @@ def read_snapshot(path: str, validate: bool = True) -> Snapshot:
                 ua = f["Parameters"].attrs  # GADGET-4 keeps its unit factors with the parameters
             if ua is not None:
                 # SWIFT names (sphsim's own), else the GADGET / OWLS names of other codes
-                UL = float(ua.get("Unit length in cgs (U_L)", ua.get("UnitLength_in_cm", 1.0)))
-                UM = float(ua.get("Unit mass in cgs (U_M)", ua.get("UnitMass_in_g", 1.0)))
+                UL = _num(ua.get("Unit length in cgs (U_L)", ua.get("UnitLength_in_cm", 1.0)))
+                UM = _num(ua.get("Unit mass in cgs (U_M)", ua.get("UnitMass_in_g", 1.0)))
                 if "Unit time in cgs (U_t)" in ua:
-                    Ut = float(ua["Unit time in cgs (U_t)"])
+                    Ut = _num(ua["Unit time in cgs (U_t)"])
                 elif "UnitTime_in_s" in ua:
-                    Ut = float(ua["UnitTime_in_s"])
+                    Ut = _num(ua["UnitTime_in_s"])
                 elif "UnitVelocity_in_cm_per_s" in ua:
-                    Ut = UL / float(ua["UnitVelocity_in_cm_per_s"])
+                    Ut = UL / _num(ua["UnitVelocity_in_cm_per_s"])
                 else:
                     Ut = 1.0
-                units = _units_from_factors(UL, UM, Ut)
+                # factors of 1 are code units (G = 1) in sphsim's files, which say so since
+                # 2026-12-15 ("Unit system"; older ones are sphsim's by their Code), and cgs in
+                # any other code's file
+                system = _attr_str(ua["Unit system"]) if "Unit system" in ua else None
+                ours = _attr_str(hd.get("Code", b"")) == "sphsim"
+                code = system == "code" if system is not None else ours
+                units = _units_from_factors(UL, UM, Ut, code=code)
             cfg = _attr_str(f["Parameters"].attrs["yaml"]) if "Parameters" in f and "yaml" in f["Parameters"].attrs else ""
-            snap = Snapshot(time=float(hd.get("Time", 0.0)), gas=gas, sinks=sinks, units=units,
-                            ndim=int(hd.get("Dimension", 3)), box_size=float(hd.get("BoxSize", 0.0)),
+            snap = Snapshot(time=_num(hd.get("Time", 0.0)), gas=gas, sinks=sinks, units=units,
+                            ndim=int(_num(hd.get("Dimension", 3))), box_size=_num(hd.get("BoxSize", 0.0)),
                             scenario=_attr_str(hd.get("Scenario", b"unknown")),
                             kernel=_attr_str(hd.get("Kernel", b"cubic_spline")), config_yaml=cfg, extra=extra,
                             units_declared=ua is not None,
@@ -353,9 +368,9 @@ def validate_particles(gas: ParticleState, path: str = "input") -> None:
         raise SnapshotError(f"'{path}': particle index {bad} has negative internal energy {gas.u[bad]}")
 
 
-def _units_from_factors(UL, UM, Ut) -> Units:
+def _units_from_factors(UL, UM, Ut, code: bool = True) -> Units:
     from sphsim.units import LENGTH, MASS
-    if UL == 1.0 and UM == 1.0 and Ut == 1.0:
+    if UL == 1.0 and UM == 1.0 and Ut == 1.0 and code:
         return Units()
 
     def name(table, v):

@@ -51,7 +51,7 @@ QUANT = typer.Option("--quantity", help="column_density | density | temperature 
                      "(default: column_density for projection, density otherwise)")
 RES = typer.Option("--resolution", help="pixels on the image's longer side")
 WIDTH = typer.Option("--width", help="image width in the run's length unit (default: fits the first snapshot)")
-CENTER = typer.Option("--center", help="X,Y,Z (run units; X,Y in 2D) | densest | com | sink (the most massive sink, the densest gas before one forms); the last three follow the gas; com in a periodic box: the box centre")
+CENTER = typer.Option("--center", help="X,Y,Z (run units; X,Y in 2D) | densest | com | sink (the most massive sink; com before one forms); the last three follow the gas; com in a periodic box: the box centre")
 AXIS = typer.Option("--axis", help="line of sight: x | y | z")
 CMAP = typer.Option("--cmap", help="matplotlib colour map (gray, inferno, hot, ...) or 'seed' (red to yellow)")
 VMIN = typer.Option("--vmin", help="colour-bar minimum in the run's units (its right-hand scale; <= 0 selects a linear scale)")

@@ -194,8 +194,11 @@ def particle_values(snap, quantity: str, mu_override: Optional[float] = None) ->
         if np.any(g.P > 0):
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = np.where(g.rho > 0, g.P / np.where(g.rho > 0, g.rho, 1.0), 0.0)
-        else:   # no pressures written (hydro off): the ideal-gas u
+        elif np.any(g.u > 0):   # no pressures written: the ideal-gas u
             t = (gamma - 1.0) * g.u
+        else:
+            raise ValueError("--quantity temperature: this snapshot has neither pressures nor internal energies "
+                             "(a run without hydro); render density or speed instead")
         if not snap.units.is_code:
             t = t * snap.units.U_v ** 2 * mu * M_PROTON / K_BOLTZMANN
         return t
@@ -546,11 +549,11 @@ def _draw_axes(ax, opts: RenderOptions, view: View, units, ny: int) -> None:
     for v in MaxNLocator(nbins=6).tick_values(x0, x1):
         if x0 + 0.12 * wx < v < x1 - 0.06 * wx:   # clear of the corners and the y labels
             ax.plot([v, v], [y0, y0 + 0.02 * wy], **line)
-            ax.text(v, y0 + 0.03 * wy, f"{v:g}", ha="center", va="bottom", **txt)
+            ax.text(v, y0 + 0.03 * wy, f"{v if abs(v) > 1e-9 * wx else 0.0:g}", ha="center", va="bottom", **txt)
     for v in MaxNLocator(nbins=6).tick_values(y0, y1):
         if y0 + 0.12 * wy < v < y1 - 0.1 * wy:   # clear of the scale bar and the time label
             ax.plot([x0, x0 + 0.02 * wx], [v, v], **line)
-            ax.text(x0 + 0.03 * wx, v, f"{v:g}", ha="left", va="center", **txt)
+            ax.text(x0 + 0.03 * wx, v, f"{v if abs(v) > 1e-9 * wy else 0.0:g}", ha="left", va="center", **txt)
     ax.text(0.5, 0.085, f"{lab[0]} [{unit}]", ha="center", va="bottom", transform=ax.transAxes, **txt)
     ax.text(0.11, 0.5, f"{lab[1]} [{unit}]", ha="left", va="center", rotation=90, transform=ax.transAxes, **txt)
 

@@ -101,7 +101,7 @@ def _check_file(path: str, p: Params, ctx: ScenarioContext, notes: list) -> dict
                 mk = float(np.sum(np.asarray(g["Masses"][...], dtype=np.float64)))
             else:
                 mk = float(mtab[k]) * nk if mtab.size > k else float("nan")
-            others.append(f"PartType{k}: {nk} particles, mass {mk:.6g}")
+            others.append(f"PartType{k}: {nk} particles, mass {mk:.6g} (file units)")
         if others:
             if not p.ignore_other_types:
                 raise ValueError(f"'{path}' holds particles sphsim does not evolve ({'; '.join(others)}); sphsim "
@@ -121,9 +121,14 @@ def _check_file(path: str, p: Params, ctx: ScenarioContext, notes: list) -> dict
                     if np.issubdtype(ids.dtype, np.signedinteger) and ids.size and ids.min() < 0:
                         facts["bad_ids"] = f"/{grp}/ParticleIDs has negative values (min {int(ids.min())})"
         pb = np.asarray(hd.get("PeriodicBox", np.zeros(3)), dtype=np.float64).ravel()
-        bs = float(np.asarray(hd.get("BoxSize", 0.0), dtype=np.float64).ravel()[0])
+        bs = np.asarray(hd.get("BoxSize", 0.0), dtype=np.float64).ravel()   # SWIFT: three lengths
         facts["periodic_box"] = pb if pb.size == 3 and np.any(pb > 0) else None
-        facts["box_size"] = bs
+        facts["box_size"] = (bs[:3] if bs.size >= 3 else np.full(3, bs[0] if bs.size else 0.0))
+        if "Dimension" in hd:
+            dim = int(np.asarray(hd["Dimension"]).ravel()[0])
+            if dim == 2 and ctx.ndim == 3:
+                raise ValueError(f"'{path}' is a 2D snapshot (/Header Dimension = 2: surface densities, z = 0) but "
+                                 f"the run has dimensions: 3; set dimensions: 2 (a 2D config) to continue it")
     return facts
 
 
@@ -232,8 +237,8 @@ def generate(p: Params, ctx: ScenarioContext) -> InitialConditions:
     if dom.get("periodic") and dom.get("box_size") is None:
         if pb is not None:
             box = tuple(float(x) * fl for x in pb)
-        elif facts.get("box_size", 0.0) > 0.0:
-            box = (float(facts["box_size"]) * fl,) * 3
+        elif np.all(facts.get("box_size", np.zeros(3)) > 0.0):
+            box = tuple(float(b) * fl for b in facts["box_size"])
         if box is not None:
             notes.append(f"initial conditions: periodic box {' x '.join(f'{b:.6g}' for b in box)} from the file")
     elif pb is not None and not dom.get("periodic"):
