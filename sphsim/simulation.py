@@ -871,7 +871,7 @@ class Simulation:
             code, msg = 3, f"unphysical state: {e}"
             last = self._last_snapshot_hint(self.outdir)
             if last:
-                msg += (f". To go on with changed settings from the last snapshot: sphsim run CONFIG --from {last} "
+                msg = msg.rstrip(".") + (f". To go on with changed settings from the last snapshot: sphsim run CONFIG --from {last} "
                         f"--out NEW_DIR --set KEY=VALUE")
         except KeyboardInterrupt:
             code, msg = 130, f"interrupted at step {self.step}, t = {self.t:.6g}; resume with --resume"
@@ -914,7 +914,7 @@ class Simulation:
     @staticmethod
     def _last_snapshot_hint(d: str) -> str:
         import glob
-        snaps = sorted(glob.glob(os.path.join(d, "snapshots", "snapshot_*.hdf5")))
+        snaps = sorted(glob.glob(os.path.join(glob.escape(d), "snapshots", "snapshot_*.hdf5")))
         return snaps[-1] if snaps else os.path.join(d, "snapshots", "snapshot_NNNN.hdf5")
 
     def _initial_warnings(self) -> None:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import yaml
 import math
 import os
 import re
@@ -44,7 +45,7 @@ DONE = ".sweep_done"
 LOCK = ".sweep_lock"
 RUN_LOG = "sweep_run.txt"
 FIXED_COLUMNS = ["status", "wall_s", "time", "steps", "energy_error", "n_sink"]
-METRIC_COLUMNS = ["rho_max", "rho_max_ratio", "r_half", "r_half_ratio"]
+METRIC_COLUMNS = ["rho_max", "rho_max_ratio", "r_half", "r_half_ratio", "snapshot_time"]
 TAIL_COLUMNS = ["message"]
 STATUS = {0: "finished", 3: "unphysical", 130: "interrupted"}
 
@@ -65,11 +66,15 @@ def split_values(text: str) -> list[str]:
             depth += 1
         elif ch in "]})":
             depth -= 1
+            if depth < 0:
+                raise ValueError(f"'{text}' closes a bracket that was never opened: check the [ ], {{ }} and ( )")
         elif ch == "," and depth == 0:
             out.append("".join(cur).strip())
             cur = []
             continue
         cur.append(ch)
+    if depth != 0 or quote:
+        raise ValueError(f"'{text}' leaves a bracket or quote open: check the [ ], {{ }}, ( ) and quotes")
     out.append("".join(cur).strip())
     return out
 
@@ -83,7 +88,10 @@ def parse_axis(item: str, opt: str = "--grid") -> tuple[str, list[str]]:
     key = key.strip()
     if not key or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*", key):
         raise ConfigError(f"{opt} '{item}': '{key}' is not a dotted config key (e.g. physics.eos.K)")
-    values = split_values(vals)
+    try:
+        values = split_values(vals)
+    except ValueError as e:
+        raise ConfigError(f"{opt} {key}: {e}")
     if any(v == "" for v in values):
         raise ConfigError(f"{opt} '{item}': empty value in the list; write {opt} {key}=V1,V2,... "
                           f"with no empty entries")
@@ -113,6 +121,7 @@ class Point:
     dir: str = ""
     error: Optional[str] = None      # config validation error (status failed, never run)
     t_end: Optional[float] = None
+    cfg: Optional[dict] = None       # the resolved config of the point
     action: str = "fresh"            # fresh | resume | overwrite | skip | invalid
     row: dict = field(default_factory=dict)
 
@@ -289,13 +298,13 @@ def _message(err: str, pointdir: str, code: int) -> str:
     lines = [ln.strip() for ln in (err or "").splitlines() if ln.strip()]
     if code != 0 and lines:
         errs = [ln for ln in lines if ln.startswith("error:")]
-        return (errs[-1] if errs else lines[-1])[:500]
+        return (errs[-1] if errs else lines[-1])[:1000]
     try:
         with open(os.path.join(pointdir, "log.txt")) as f:
             ll = [ln.strip() for ln in f if ln.strip()]
-        return ll[-1][:500] if ll else ""
+        return ll[-1][:1000] if ll else ""
     except OSError:
-        return lines[-1][:500] if lines else ""
+        return lines[-1][:1000] if lines else ""
 
 
 # ------------------------------------------------------------------------- metrics
@@ -314,6 +323,7 @@ def _snapshot_metrics(path: str) -> dict:
     import h5py
     import numpy as np
     with h5py.File(path, "r") as f:
+        t = float(np.asarray(f["Header"].attrs.get("Time", np.nan)).ravel()[0])
         g = f["PartType0"]
         pos = np.asarray(g["Coordinates"][...], dtype=float)
         m = np.asarray(g["Masses"][...], dtype=float)
@@ -321,7 +331,8 @@ def _snapshot_metrics(path: str) -> dict:
         if "PartType5" in f:
             pos = np.vstack([pos, f["PartType5"]["Coordinates"][...]])
             m = np.concatenate([m, f["PartType5"]["Masses"][...]])
-    return {"rho_max": float(rho.max()) if rho.size else float("nan"), "r_half": _half_mass_radius(pos, m)}
+    return {"rho_max": float(rho.max()) if rho.size else float("nan"), "r_half": _half_mass_radius(pos, m),
+            "time": t}
 
 
 def point_row(pointdir: str) -> dict:
@@ -345,11 +356,12 @@ def point_row(pointdir: str) -> dict:
                     row["energy_error"] = float(abs(d["e_tot"][-1] - e0) / abs(e0) if e0 else abs(d["e_tot"][-1]))
         except (OSError, KeyError, ValueError, IndexError):
             pass
-    snaps = sorted(glob.glob(os.path.join(pointdir, "snapshots", "snapshot_*.hdf5")))
+    snaps = sorted(glob.glob(os.path.join(glob.escape(pointdir), "snapshots", "snapshot_*.hdf5")))
     if snaps:
         try:
             first, last = _snapshot_metrics(snaps[0]), _snapshot_metrics(snaps[-1])
             row["rho_max"], row["r_half"] = last["rho_max"], last["r_half"]
+            row["snapshot_time"] = last.get("time")   # the metrics' moment (an exit 3 stops between snapshots)
             with np.errstate(all="ignore"):
                 if first["rho_max"] > 0:
                     row["rho_max_ratio"] = last["rho_max"] / first["rho_max"]
@@ -504,16 +516,23 @@ def plan(config: str, grid, zips, sets, out: Optional[str]):
         try:
             cfg = load_config(config, list(sets or []) + p.sets)
             p.t_end = float(cfg["time"]["t_end"])
+            p.cfg = cfg
         except ConfigError as e:
             p.error = " ".join(str(e).split())
             p.action = "invalid"
             p.row = {"status": "failed", "message": p.error}
         points.append(p)
     # a swept key that no point reads makes every point the same run
-    cfgs = []
+    cfgs = [p.cfg for p in points if p.action != "invalid"]
+    from sphsim.config import dump_yaml
+    seen: dict = {}
     for p in points:
-        if p.action != "invalid":
-            cfgs.append(load_config(config, list(sets or []) + p.sets))
+        if p.cfg is not None:
+            y = dump_yaml(p.cfg)
+            if y in seen:
+                raise ConfigError(f"grid points {seen[y]} and {p.name} are the same run (equal values written two "
+                                  f"ways, e.g. 0.1 and 1e-1): give each value once")
+            seen[y] = p.name
     for k in keys:
         why = [unused_key(k, c) for c in cfgs]
         if cfgs and all(why):
@@ -527,16 +546,40 @@ def plan(config: str, grid, zips, sets, out: Optional[str]):
 
 
 def decide(p: Point) -> None:
+    """skip (finished or unphysical at this t_end), resume, overwrite or fresh. A point
+    directory holding a run of another config (a physics --set changed between reruns) is bad
+    input: its results would be reported as this grid's."""
     if p.action == "invalid":
         return
+    from sphsim.config import ConfigError, resume_mismatch
     done = _read_json(os.path.join(p.dir, DONE))
-    has_cfg = os.path.exists(os.path.join(p.dir, "config.yaml"))
-    if done and has_cfg and done.get("exit_code") in (0, 3) and done.get("t_end") == p.t_end:
+    cpath = os.path.join(p.dir, "config.yaml")
+    has_cfg = os.path.exists(cpath)
+    if has_cfg and p.cfg is not None:
+        try:
+            with open(cpath) as f:
+                old = yaml.safe_load(f) or {}
+        except (OSError, yaml.YAMLError):
+            old = None
+        key = resume_mismatch(old, p.cfg) if isinstance(old, dict) else None
+        if key is not None:
+            def get(d, k):
+                for part in k.split("."):
+                    d = d.get(part) if isinstance(d, dict) else None
+                return d
+            raise ConfigError(f"point {p.name} in '{os.path.dirname(p.dir)}' was run with {key} = {get(old, key)!r}, "
+                              f"this sweep asks for {get(p.cfg, key)!r}: its results are not this grid's. Use "
+                              f"another --out, or remove '{p.dir}' to run it again")
+    reached = True
+    if done and done.get("exit_code") == 0:
+        row = point_row(p.dir)
+        reached = row.get("time") is not None and row["time"] >= p.t_end * (1 - 1e-9) - 1e-300
+    if done and has_cfg and done.get("exit_code") in (0, 3) and done.get("t_end") == p.t_end and reached:
         p.action = "skip"
         p.row = {"status": STATUS[done["exit_code"]], "message": done.get("message", "")}
         p.row.update(point_row(p.dir))
     else:
-        p.action = run_action(p.dir)
+        p.action = run_action(p.dir)   # (a --max-steps dry run resumes to t_end)
     if p.action != "skip":
         p.row = {"status": "pending"}
 
@@ -578,10 +621,56 @@ def sweep_cmd(
         keys, points, outdir = plan(config, grid, zip_, set_, out)
     except ConfigError as e:
         fail(str(e))
-    os.makedirs(outdir, exist_ok=True)
+    try:
+        os.makedirs(outdir, exist_ok=True)
+        lock_dir(outdir)
+        logf = open(os.path.join(outdir, "sweep.log"), "a")
+    except OSError as e:
+        fail(f"sweep directory '{outdir}' cannot be created or written ('{e.filename or outdir}': "
+             f"{e.strerror or e}); choose another --out")
+    except ConfigError as e:
+        fail(str(e))
+    try:
+        _sweep(config, keys, points, outdir, logf, set_, workers, threads_per_run, scheduler, max_steps, quiet)
+    except ConfigError as e:
+        fail(str(e))
+    except OSError as e:
+        fail(f"sweep directory '{outdir}': cannot write '{e.filename or outdir}' ({e.strerror or e}); the points "
+             f"already run are kept: free the space or fix the permissions and rerun the same command")
+    finally:
+        unlock_dir(outdir)
+
+
+SWEEP_LOCK = ".sweep_running"
+
+
+def lock_dir(outdir: str) -> None:
+    """One sweep at a time in a directory: a second one would stop the first one's runs and
+    both would rewrite summary.csv. A lock left by a sweep that died (its pid gone, same host)
+    is taken over."""
+    path = os.path.join(outdir, SWEEP_LOCK)
+    lk = _read_json(path)
+    if lk and lk.get("host") == socket.gethostname() and int(lk.get("pid", -1)) != os.getpid() \
+            and _pid_alive(int(lk.get("pid", -1))):
+        from sphsim.config import ConfigError
+        raise ConfigError(f"another sweep (pid {lk['pid']}) is running in '{outdir}': wait for it, or stop it "
+                          f"(Ctrl-C or kill {lk['pid']}; its runs checkpoint) and rerun")
+    _write_json(path, {"host": socket.gethostname(), "pid": os.getpid()})
+
+
+def unlock_dir(outdir: str) -> None:
+    path = os.path.join(outdir, SWEEP_LOCK)
+    lk = _read_json(path)
+    if lk and int(lk.get("pid", -1)) == os.getpid():
+        try:
+            os.remove(path)
+        except OSError:
+            pass
+
+
+def _sweep(config, keys, points, outdir, logf, set_, workers, threads_per_run, scheduler, max_steps, quiet):
     config_abs = os.path.abspath(config)
     summary = os.path.join(outdir, "summary.csv")
-    logf = open(os.path.join(outdir, "sweep.log"), "a")
 
     def echo(msg, console=None):
         logf.write(time.strftime("%Y-%m-%d %H:%M:%S ") + msg + "\n")
@@ -598,6 +687,12 @@ def sweep_cmd(
         if p.action == "skip":
             echo(f"skip {p.name}: already {p.row['status']}")
     todo = [p for p in points if p.action in ("fresh", "resume", "overwrite")]
+    names = {p.name for p in points}
+    others = sorted(d for d in os.listdir(outdir) if d not in names
+                    and os.path.exists(os.path.join(outdir, d, "config.yaml")))
+    if others:
+        echo(f"note: {len(others)} point director{'y' if len(others) == 1 else 'ies'} in {outdir} from another grid "
+             f"(e.g. {others[0]}) are kept but not in this summary.csv")
     write_summary(summary, keys, points)
     interrupted = False
     if todo:
@@ -645,8 +740,19 @@ def _execute(todo, points, keys, summary, config_abs, sets, workers, threads, sc
             n = workers or max(1, (os.cpu_count() or 1) // threads)
             n = min(n, len(todo))
             logging.getLogger("distributed").setLevel(logging.ERROR)
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                                   silence_logs=logging.ERROR)
+            # the worker processes start with SIGINT ignored (inherited): a terminal's Ctrl-C
+            # reaches the whole process group, and the sweep itself stops the runs in order
+            # (each checkpoints); the workers would only print KeyboardInterrupt tracebacks
+            try:
+                old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            except ValueError:
+                old_int = None
+            try:
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                       silence_logs=logging.ERROR)
+            finally:
+                if old_int is not None:
+                    signal.signal(signal.SIGINT, old_int)
             client = Client(cluster)
             echo(f"{len(todo)} points on a LocalCluster of {n} workers ({threads} thread(s) per run)")
         futs = {}
@@ -666,8 +772,12 @@ def _execute(todo, points, keys, summary, config_abs, sets, workers, threads, sc
                 p.row = {"status": _status(res["exit_code"]), "message": res["message"]}
                 p.row.update(point_row(p.dir))
                 p.row.setdefault("wall_s", res["elapsed_s"])
+                if (res["exit_code"] == 0 and p.row.get("time") is not None
+                        and p.row["time"] < p.t_end * (1 - 1e-9)):
+                    p.row["status"] = "stopped"   # --max-steps: a rerun without it goes on to t_end
+                    p.row["message"] = f"stopped at --max-steps before t_end = {p.t_end:g}; rerun to continue"
             except Exception as e:  # the task itself failed (worker died, ...): contained
-                p.row = {"status": "failed", "message": f"{type(e).__name__}: {e}"[:500]}
+                p.row = {"status": "failed", "message": f"{type(e).__name__}: {e}"[:1000]}
             done += 1
             r = p.row
             echo(f"[{done}/{len(points)}] {p.name}: {r['status']} t={_fmt(r.get('time'))} steps={_fmt(r.get('steps'))} "
@@ -677,9 +787,12 @@ def _execute(todo, points, keys, summary, config_abs, sets, workers, threads, sc
             write_summary(summary, keys, points)
     except KeyboardInterrupt:
         interrupted = True
-        echo("interrupted: stopping the workers (runs write a checkpoint and exit)")
-        if not scheduler:
-            _stop_local_runs(todo)
+        n_stop = _stop_local_runs(todo)
+        if scheduler:
+            echo(f"interrupted: {n_stop} run(s) on this host asked to stop (they write a checkpoint and exit); runs "
+                 f"on other hosts of the scheduler go on to their end: rerun the same command to collect them")
+        else:
+            echo("interrupted: stopping the workers (runs write a checkpoint and exit)")
         for p in todo:
             if p.row.get("status") == "pending":
                 p.row = {"status": "interrupted", "message": "sweep interrupted; rerun to resume"}

@@ -66,6 +66,23 @@ def test_plot_sweep_summary(tmp_path):
     assert (tmp_path / "plots" / "sweep_wall_s.png").exists()
 
 
+def test_plot_sweep_collapse_metrics_and_a_non_numeric_grid(tmp_path):
+    with open(tmp_path / "summary.csv", "w") as f:
+        f.write("output.extra_fields,physics.eos.K,status,wall_s,time,steps,energy_error,n_sink,rho_max,"
+                "rho_max_ratio,r_half,r_half_ratio\n")
+        for ef in ("[]", "[Acceleration]"):
+            for K in (0.1, 1.0, 10.0):
+                f.write(f'"{ef}",{K},finished,1,1.0,10,1e-3,0,1,{1 / K},1,{K}\n')
+    r = runner.invoke(app, ["plot", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    for m in ("rho_max_ratio", "r_half_ratio"):   # against K, the first numeric key
+        assert (tmp_path / "plots" / f"sweep_{m}.png").exists()
+    with open(tmp_path / "summary.csv", "w") as f:
+        f.write("output.extra_fields,status,wall_s,time,steps,energy_error,n_sink\n\"[]\",finished,1,1,1,0,0\n")
+    r = runner.invoke(app, ["plot", str(tmp_path)])
+    assert r.exit_code == 2 and "no grid key has numeric values" in r.output, r.output
+
+
 @pytest.mark.parametrize("case", ["missing_dir", "no_csv", "bad_header", "empty"])
 def test_plot_bad_input_exit_2(tmp_path, case):
     target = tmp_path

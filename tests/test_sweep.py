@@ -246,3 +246,51 @@ def test_sigterm_stops_runs_with_checkpoint_and_rerun_resumes(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.count("resume physics.eos.K=") == 2
     assert [row["status"] for row in rows(out)] == ["finished", "finished"]
+
+
+def test_dry_run_then_full_run_and_a_changed_physics_set_is_refused(tmp_path):
+    """A --max-steps dry run is 'stopped', not 'finished', and the rerun without it goes on to
+    t_end (it used to skip the points as finished at t = 0.1 of 0.3). A rerun whose --set changes
+    the physics is bad input: the points' results would be reported for the new settings."""
+    cfg = write_yaml(tmp_path / "tiny.yaml", TINY)
+    out = str(tmp_path / "sw")
+    args = ["sweep", cfg, "--grid", "physics.eos.K=0.1,1", "--out", out, "--workers", "2"]
+    r = run_cli(*args, "--max-steps", "1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert [x["status"] for x in rows(out)] == ["stopped", "stopped"]
+    assert all(int(x["steps"]) == 1 for x in rows(out))
+    r = run_cli(*args, "--set", "physics.gravity.softening=0.1")
+    assert r.returncode == 2 and "physics.gravity.softening" in r.stderr and "another --out" in r.stderr, r.stderr
+    r = run_cli(*args)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "resume" in r.stdout
+    for x in rows(out):
+        assert x["status"] == "finished" and float(x["time"]) == pytest.approx(0.04)
+        assert float(x["snapshot_time"]) == pytest.approx(0.04)
+
+
+def test_bracketed_values_equal_values_and_locked_or_unwritable_dirs(tmp_path):
+    from sphsim.io.checkpoint import latest_checkpoint
+    # a point directory name with [ ] (list values): globs must not read them as patterns
+    d = tmp_path / "output.extra_fields=[Acceleration]"
+    (d / "snapshots").mkdir(parents=True)
+    (d / "checkpoints").mkdir()
+    (d / "checkpoints" / "checkpoint_0000000004.hdf5").write_text("")
+    assert latest_checkpoint(str(d / "checkpoints")).endswith("checkpoint_0000000004.hdf5")
+    cfg = write_yaml(tmp_path / "tiny.yaml", TINY)
+    for grid, needle in (("physics.eos.K=0.1,1e-1", "are the same run"), ("physics.eos.K=1]],2", "bracket")):
+        r = run_cli("sweep", cfg, "--grid", grid, "--out", str(tmp_path / "s1"))
+        assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    (tmp_path / "afile").write_text("x")
+    r = run_cli("sweep", cfg, "--grid", "physics.eos.K=0.1,1", "--out", str(tmp_path / "afile" / "sub"))
+    assert r.returncode == 2 and "cannot be created or written" in r.stderr and "Traceback" not in r.stderr
+    # a live sweep holds the directory: a second one is refused
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        os.makedirs(tmp_path / "s2")
+        S._write_json(str(tmp_path / "s2" / S.SWEEP_LOCK), {"host": __import__("socket").gethostname(), "pid": live.pid})
+        r = run_cli("sweep", cfg, "--grid", "physics.eos.K=0.1,1", "--out", str(tmp_path / "s2"))
+        assert r.returncode == 2 and f"another sweep (pid {live.pid})" in r.stderr, r.stderr
+    finally:
+        live.kill()
+        live.wait()

@@ -38,7 +38,7 @@ def write_checkpoint(cdir: str, step: int, gas: ParticleState, sinks: SinkState,
         f.attrs["config_yaml"] = np.bytes_(config_yaml)
 
     atomic_h5_write(path, writer)
-    old = sorted(glob.glob(os.path.join(cdir, "checkpoint_*.hdf5")))
+    old = sorted(glob.glob(os.path.join(glob.escape(cdir), "checkpoint_*.hdf5")))
     for p in old[:-keep]:
         try:
             os.remove(p)
@@ -48,14 +48,14 @@ def write_checkpoint(cdir: str, step: int, gas: ParticleState, sinks: SinkState,
 
 
 def latest_checkpoint(cdir: str) -> str | None:
-    files = sorted(glob.glob(os.path.join(cdir, "checkpoint_*.hdf5")))
+    files = sorted(glob.glob(os.path.join(glob.escape(cdir), "checkpoint_*.hdf5")))
     return files[-1] if files else None
 
 
 def remove_stale_tmp(*dirs: str) -> list[str]:
     removed = []
     for d in dirs:
-        for p in glob.glob(os.path.join(d, "*.tmp")):
+        for p in glob.glob(os.path.join(glob.escape(d), "*.tmp")):
             os.remove(p)
             removed.append(p)
     return removed

@@ -122,9 +122,9 @@ def find_snapshots(path: str) -> list[str]:
     if os.path.isfile(path):
         return [path]
     sub = os.path.join(path, "snapshots")
-    files = sorted(glob.glob(os.path.join(sub, "snapshot_*.hdf5")))
+    files = sorted(glob.glob(os.path.join(glob.escape(sub), "snapshot_*.hdf5")))
     if not files:
-        files = sorted(glob.glob(os.path.join(path, "*.hdf5")) + glob.glob(os.path.join(path, "*.h5")))
+        files = sorted(glob.glob(os.path.join(glob.escape(path), "*.hdf5")) + glob.glob(os.path.join(glob.escape(path), "*.h5")))
     if not files:
         raise SnapshotError(f"'{path}' holds no snapshots (expected {sub}/snapshot_NNNN.hdf5): run "
                             f"`sphsim run` first or point to a snapshot file")

@@ -223,10 +223,17 @@ def plot_summary(csv_path: str, out_dir: str) -> list[str]:
     if not keys:
         raise ValueError(f"'{csv_path}' has no grid-key columns before 'status'")
     os.makedirs(out_dir, exist_ok=True)
-    x_key = keys[0]
-    g_key = keys[1] if len(keys) > 1 else None
+    # the x axis: the first grid key with numbers; the others label the lines (all of them,
+    # so that points differing only in a third key do not share a line)
+    numeric = [k for k in keys if any(_num(r[k]) is not None for r in rows)]
+    if not numeric:
+        raise ValueError(f"'{csv_path}': no grid key has numeric values ({', '.join(keys)}), so there is no "
+                         f"axis to plot against; the table itself is summary.csv")
+    x_key = numeric[0]
+    g_keys = [k for k in keys if k != x_key]
+    g_key = ",".join(g_keys) if g_keys else None
     pngs = []
-    for metric in ("energy_error", "wall_s", "n_sink"):
+    for metric in ("energy_error", "wall_s", "n_sink", "rho_max_ratio", "r_half_ratio"):
         if metric not in fields:
             continue
         groups = {}
@@ -234,7 +241,7 @@ def plot_summary(csv_path: str, out_dir: str) -> list[str]:
             x, y = _num(r[x_key]), _num(r[metric])
             if x is None or y is None:
                 continue
-            groups.setdefault(r[g_key] if g_key else "", []).append((x, y))
+            groups.setdefault(",".join(r[k] for k in g_keys) if g_keys else "", []).append((x, y))
         if not groups:
             continue
         plt, fig, (ax,) = _fig(1, 3.6)
@@ -243,7 +250,8 @@ def plot_summary(csv_path: str, out_dir: str) -> list[str]:
             xs, ys = zip(*pts)
             ax.plot(xs, np.abs(ys) if metric == "energy_error" else ys, "o-",
                     label=f"{g_key}={g}" if g_key else None)
-        if metric in ("energy_error", "wall_s") and all(abs(y) > 0 for pts in groups.values() for _, y in pts):
+        if metric in ("energy_error", "wall_s", "rho_max_ratio", "r_half_ratio") and \
+                all(abs(y) > 0 for pts in groups.values() for _, y in pts):
             ax.set_yscale("log")
         xs_all = [x for pts in groups.values() for x, _ in pts]
         if min(xs_all) > 0 and max(xs_all) / min(xs_all) > 50:
