@@ -574,7 +574,9 @@ def decide(p: Point) -> None:
     if done and done.get("exit_code") == 0:
         row = point_row(p.dir)
         reached = row.get("time") is not None and row["time"] >= p.t_end * (1 - 1e-9) - 1e-300
-    if done and has_cfg and done.get("exit_code") in (0, 3) and done.get("t_end") == p.t_end and reached:
+    # (exit 0 at or past this t_end, e.g. after t_end was lowered: nothing left to run)
+    if done and has_cfg and reached and (done.get("exit_code") == 0 or
+                                         (done.get("exit_code") == 3 and done.get("t_end") == p.t_end)):
         p.action = "skip"
         p.row = {"status": STATUS[done["exit_code"]], "message": done.get("message", "")}
         p.row.update(point_row(p.dir))
