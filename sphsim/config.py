@@ -549,7 +549,26 @@ def fill_legacy(old: dict, new: dict) -> list[str]:
             old[sec][name] = val
             new.setdefault(sec, {})[name] = val
             filled.append(key)
+        elif (isinstance(old.get(sec), dict) and old[sec].get(name) == val and isinstance(new.get(sec), dict)
+              and new[sec].get(name) == _default_of(key) and val != _default_of(key)):
+            # an earlier resume wrote the legacy value into the run's config.yaml; the config
+            # at hand holds the present default, i.e. does not set the key: the run goes on as
+            # it started
+            new[sec][name] = val
     return filled
+
+
+def _default_of(key: str):
+    model = Config
+    for part in key.split("."):
+        f = model.model_fields[part]
+        sub = [t for t in getattr(f.annotation, "__args__", (f.annotation,))
+               if isinstance(t, type) and issubclass(t, BaseModel)]
+        if sub:
+            model = sub[0]
+        else:
+            return f.default_factory() if f.default_factory else f.default
+    return None
 
 
 def resume_mismatch(old: dict, new: dict, prefix: str = "") -> Optional[str]:

@@ -471,8 +471,14 @@ class Simulation:
                     "the energy criterion (u falling)" if self.adiabatic and g.dudt[i] < 0
                     and 0.3 * g.u[i] / -g.dudt[i] <= dts[i] * (1 + 1e-12) else "the acceleration criterion")
             where = (f"gas particle id {int(g.ids[i])} ({crit}: h = {g.h[i]:.3g}, rho = {g.rho[i]:.3g}, "
-                     f"v_sig = {g.vsig[i]:.3g}, |a| = {a:.3g})")
-            if self.forces.gravity:
+                     f"v_sig = {g.vsig[i]:.3g}, |a| = {a:.3g})" if self.hydro else
+                     f"particle id {int(g.ids[i])} (the acceleration criterion sqrt(eta_accel eps / |a|): eps = "
+                     f"{soft[i]:.3g}, |a| = {a:.3g})")
+            if self.forces.gravity and not self.hydro:
+                fix = ("Close encounters set this step (no hydro): increase physics.gravity.softening, or raise "
+                       "integrator.eta_accel if accuracy allows"
+                       + (", or check physics.external_potential" if self.forces.ext is not None else ""))
+            elif self.forces.gravity:
                 sink_fix = ("lower physics.sinks.density_threshold so that collapsing gas becomes a sink sooner"
                             if self.sinks_on else "enable sinks (physics.sinks.enabled) for collapsing gas")
                 fix = (sink_fix[0].upper() + sink_fix[1:] + ", or increase physics.gravity.softening"
@@ -496,6 +502,11 @@ class Simulation:
                         "merge (physics.sinks.merge: true)" if self.sinks_on else
                         "The sinks of the initial conditions keep their own AccretionRadius (the sink step's "
                         "length): give them larger radii in the file")
+        cap = ic["dt_max"] or float(self.cfg["output"]["snapshot_dt"])
+        if cap <= best[0]:
+            src = "integrator.dt_max" if ic["dt_max"] else "output.snapshot_dt (integrator.dt_max is null)"
+            return (f"the largest step allowed, {src} = {cap:.3g}, not by a particle",
+                    f"Raise {src.split(' ')[0]} if accuracy allows, or lower time.t_end")
         return best[1], best[2]
 
     def do_step(self, dt: float) -> None:
@@ -929,7 +940,7 @@ class Simulation:
                          f"= {thr:g} at the start (max density {self.gas.rho.max():.4g}); sinks may form at once "
                          f"wherever the other checks pass: raise the threshold above the initial densities")
         nn = float(self.cfg["physics"]["hydro"]["n_neighbours"])
-        if self.hydro and 0 < self.gas.n < nn:
+        if self.hydro and 0 < self.gas.n < nn and self.cfg["physics"]["hydro"]["smoothing"] == "adaptive":
             self.log(f"warning: {self.gas.n} gas particles are fewer than physics.hydro.n_neighbours = {nn:g}: every "
                      f"smoothing length spans the whole cloud (densities and pressures are those of one smeared "
                      f"blob); use more particles or fewer neighbours")
@@ -940,7 +951,8 @@ class Simulation:
             # the generator puts E_therm = alpha_therm |E_grav| into u = (3/2) c_s^2; this gas
             # follows physics.eos.cs instead, so the two had better agree
             cs_ic = math.sqrt(float(self.gas.u[0]) / 1.5)
-            if abs(float(e["cs"]) / cs_ic - 1.0) > 0.02:   # (a 2D E_grav varies ~0.5% with N)
+            tol = 0.02 if self.ndim == 3 else 0.05   # (a 2D E_grav is the particles' pair sum: ~3% at N = 300)
+            if abs(float(e["cs"]) / cs_ic - 1.0) > tol:
                 self.log(f"warning: initial_conditions.alpha_therm = {ic['alpha_therm']:g} means c_s = {cs_ic:.6g}, "
                          f"but the {e['type']} gas follows physics.eos.cs = {float(e['cs']):.6g} (alpha_therm sets "
                          f"only u, which this EOS does not read): set physics.eos.cs: {cs_ic:.6g} for the "

@@ -204,6 +204,9 @@ def _child() -> None:
     the first one into a single SIGINT (the run writes a checkpoint and exits 130) and ignores
     the rest (a second SIGINT would abort the run while it writes that checkpoint)."""
     fired = []
+    # a LocalCluster worker ignores SIGINT (a terminal's Ctrl-C); its runs must not inherit that,
+    # or the stop the sweep sends (SIGUSR1 -> SIGINT) would be lost before the run's own handler
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def on_parent_death(signum, frame):
         if not fired:
@@ -533,7 +536,12 @@ def plan(config: str, grid, zips, sets, out: Optional[str]):
                 raise ConfigError(f"grid points {seen[y]} and {p.name} are the same run (equal values written two "
                                   f"ways, e.g. 0.1 and 1e-1): give each value once")
             seen[y] = p.name
+    zipped = set()
+    for item in zips or []:
+        zipped.add(item.split("=", 1)[0].strip())
     for k in keys:
+        if k in zipped and len(zipped) > 1:
+            continue   # varies together with other keys: the points differ if any of those is read
         why = [unused_key(k, c) for c in cfgs]
         if cfgs and all(why):
             raise ConfigError(f"--grid/--zip {k}: {why[0]}, so every point would be the same run; sweep a "
@@ -551,7 +559,7 @@ def decide(p: Point) -> None:
     input: its results would be reported as this grid's."""
     if p.action == "invalid":
         return
-    from sphsim.config import ConfigError, resume_mismatch
+    from sphsim.config import ConfigError, fill_legacy, resume_mismatch
     done = _read_json(os.path.join(p.dir, DONE))
     cpath = os.path.join(p.dir, "config.yaml")
     has_cfg = os.path.exists(cpath)
@@ -561,7 +569,12 @@ def decide(p: Point) -> None:
                 old = yaml.safe_load(f) or {}
         except (OSError, yaml.YAMLError):
             old = None
-        key = resume_mismatch(old, p.cfg) if isinstance(old, dict) else None
+        key = None
+        if isinstance(old, dict):
+            import copy
+            new = copy.deepcopy(p.cfg)
+            fill_legacy(old, new)   # a point that predates a key continues as it started (as --resume does)
+            key = resume_mismatch(old, new)
         if key is not None:
             def get(d, k):
                 for part in k.split("."):
@@ -570,13 +583,14 @@ def decide(p: Point) -> None:
             raise ConfigError(f"point {p.name} in '{os.path.dirname(p.dir)}' was run with {key} = {get(old, key)!r}, "
                               f"this sweep asks for {get(p.cfg, key)!r}: its results are not this grid's. Use "
                               f"another --out, or remove '{p.dir}' to run it again")
-    reached = True
-    if done and done.get("exit_code") == 0:
+    code = done.get("exit_code") if done else None
+    reached = False   # the run got to this t_end (or beyond it, after t_end was lowered)
+    if code in (0, 3):
         row = point_row(p.dir)
         reached = row.get("time") is not None and row["time"] >= p.t_end * (1 - 1e-9) - 1e-300
-    # (exit 0 at or past this t_end, e.g. after t_end was lowered: nothing left to run)
-    if done and has_cfg and reached and (done.get("exit_code") == 0 or
-                                         (done.get("exit_code") == 3 and done.get("t_end") == p.t_end)):
+    # finished: at t_end (not a --max-steps stop); unphysical: stopped before this same t_end,
+    # or already past it
+    if done and has_cfg and ((code == 0 and reached) or (code == 3 and (done.get("t_end") == p.t_end or reached))):
         p.action = "skip"
         p.row = {"status": STATUS[done["exit_code"]], "message": done.get("message", "")}
         p.row.update(point_row(p.dir))
@@ -650,14 +664,30 @@ def lock_dir(outdir: str) -> None:
     """One sweep at a time in a directory: a second one would stop the first one's runs and
     both would rewrite summary.csv. A lock left by a sweep that died (its pid gone, same host)
     is taken over."""
+    from sphsim.config import ConfigError
     path = os.path.join(outdir, SWEEP_LOCK)
-    lk = _read_json(path)
-    if lk and lk.get("host") == socket.gethostname() and int(lk.get("pid", -1)) != os.getpid() \
-            and _pid_alive(int(lk.get("pid", -1))):
-        from sphsim.config import ConfigError
-        raise ConfigError(f"another sweep (pid {lk['pid']}) is running in '{outdir}': wait for it, or stop it "
-                          f"(Ctrl-C or kill {lk['pid']}; its runs checkpoint) and rerun")
-    _write_json(path, {"host": socket.gethostname(), "pid": os.getpid()})
+    me = {"host": socket.gethostname(), "pid": os.getpid()}
+    for _ in range(2):
+        try:   # created exclusively: two sweeps starting at once cannot both take it
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            lk = _read_json(path) or {}
+            pid = int(lk.get("pid", -1))
+            if lk.get("host") not in (None, me["host"]):
+                raise ConfigError(f"a sweep on host {lk['host']} (pid {pid}) holds '{outdir}' ({SWEEP_LOCK}): wait "
+                                  f"for it; if it is no longer running, delete {path} and rerun")
+            if pid != os.getpid() and pid > 0 and _pid_alive(pid):
+                raise ConfigError(f"another sweep (pid {pid}) is running in '{outdir}': wait for it, or stop it "
+                                  f"(Ctrl-C or kill {pid}; its runs checkpoint) and rerun")
+            try:   # left by a sweep that died: take it over
+                os.remove(path)
+            except OSError:
+                pass
+            continue
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        return
+    raise ConfigError(f"cannot take the sweep lock {path}: another sweep is starting in '{outdir}'; rerun")
 
 
 def unlock_dir(outdir: str) -> None:

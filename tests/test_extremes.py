@@ -436,3 +436,14 @@ def test_viscosity_above_its_bound_is_bad_input(tmp_path):
                 env=ENV)
     assert r.returncode == 2 and "physics.viscosity.alpha" in r.stderr and "10" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_step_limiter_names_dt_max_and_fits_a_run_without_hydro(tmp_path):
+    sim = _sim(tmp_path, sphere(200, U_VIR), "cap", ["integrator.dt_max=1e-6"])
+    sim.run()
+    what, fix = sim.step_limiter()
+    assert "integrator.dt_max = 1e-06" in what and "Raise integrator.dt_max" in fix
+    sim = _sim(tmp_path, sphere(200, U_VIR), "nbody", ["physics.hydro.enabled=false"])
+    sim.run()
+    what, fix = sim.step_limiter()
+    assert what.startswith("particle id") and "sinks" not in fix and "softening" in fix

@@ -294,3 +294,32 @@ def test_bracketed_values_equal_values_and_locked_or_unwritable_dirs(tmp_path):
     finally:
         live.kill()
         live.wait()
+
+
+def test_zip_of_a_key_without_effect_with_one_that_is_read_is_a_sweep(tmp_path):
+    """The alpha_therm message recommends zipping it with physics.eos.cs: that sweep must run
+    (its points differ through cs), while alpha_therm alone is refused."""
+    from sphsim.config import ConfigError
+    cfg = os.path.join(ROOT, "configs", "protostar.yaml")
+    keys, pts, _ = S.plan(cfg, None, ["initial_conditions.alpha_therm=0.25,0.3", "physics.eos.cs=0.0628307,0.0688274"],
+                          [], str(tmp_path / "z"))
+    assert len(pts) == 2 and all(p.action != "invalid" for p in pts)
+    with pytest.raises(ConfigError, match="alpha_therm has no effect"):
+        S.plan(cfg, ["initial_conditions.alpha_therm=0.25,0.3"], None, [], str(tmp_path / "a"))
+
+
+def test_point_that_predates_a_key_is_resumed_not_refused(tmp_path):
+    """A point run before integrator.predict existed (or resumed since, which stored the legacy
+    value) continues as it started, as `sphsim run --resume` does."""
+    import yaml
+    cfg = write_yaml(tmp_path / "tiny.yaml", TINY)
+    keys, pts, out = S.plan(cfg, ["physics.eos.K=0.1"], None, [], str(tmp_path / "s"))
+    p = pts[0]
+    os.makedirs(p.dir)
+    old = yaml.safe_load(yaml.safe_dump(p.cfg))
+    del old["integrator"]["predict"]
+    for stored in (old, dict(old, integrator=dict(old["integrator"], predict=False))):
+        with open(os.path.join(p.dir, "config.yaml"), "w") as f:
+            yaml.safe_dump(stored, f)
+        S.decide(p)   # no ConfigError
+        assert p.action in ("overwrite", "resume")
