@@ -202,10 +202,13 @@ def test_resume_of_a_run_that_predates_a_key_continues_as_it_started(tmp_path, c
     old = yaml.safe_load(open(path))
     del old["integrator"]["predict"]
     yaml.safe_dump(old, open(path, "w"))
-    r = cli("run", cfg, "--out", out, *base, "--resume")
+    r = cli("run", cfg, "--out", out, *base, "--resume", "--max-steps", "3")
     assert r.returncode == 0, r.stderr
     assert "predates integrator.predict" in open(os.path.join(out, "log.txt")).read()
     assert yaml.safe_load(open(path))["integrator"]["predict"] is False
+    # a second resume with the same command: the stored legacy value is not a mismatch
+    r = cli("run", cfg, "--out", out, *base, "--resume")
+    assert r.returncode == 0, r.stderr
     assert snapshots_equal(ref, out) == 5
 
 
