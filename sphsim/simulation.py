@@ -436,21 +436,27 @@ class Simulation:
     CRAWL_EVERY_S = 30.0   # and again at this interval until it warns
 
     def _check_pace(self, t_end: float) -> None:
-        """Once per process: if the pace so far projects more than a day of wall time to t_end,
+        """Once per process: if the pace of the last interval projects more than a day of wall
+        time to t_end,
         say so and name what sets the smallest step (a run can crawl without ever reaching
         integrator.dt_min, e.g. sinks with a tiny accretion radius)."""
         now = _time.perf_counter()
         if self._pace_warned or now - self._wall0 < self.CRAWL_AFTER_S or now - self._pace_checked < self.CRAWL_EVERY_S:
             return
-        self._pace_checked = now
-        done = self.t - self._t_proc0
-        remain = (t_end - self.t) * (now - self._wall0) / done if done > 0 else math.inf
+        # the pace of the last interval, not since the start: the first minute of a cold start
+        # is mostly JIT compilation, which would project a crawl that is not there
+        t_prev, w_prev = self._pace_mark
+        self._pace_checked, self._pace_mark = now, (self.t, now)
+        if w_prev is None:
+            return
+        done = self.t - t_prev
+        remain = (t_end - self.t) * (now - w_prev) / done if done > 0 else math.inf
         if remain > self.CRAWL_S:
             self._pace_warned = True
             what, fix = self.step_limiter()
             hours = "more than 1e6" if not math.isfinite(remain) or remain > 3.6e9 else f"~{remain / 3600:.3g}"
             u = "" if self.units.is_code else f" {self.units.time}"
-            self.log(f"warning: at the pace so far ({done / (now - self._wall0):.3g}{u} of simulated time per wall "
+            self.log(f"warning: at the pace of the last {now - w_prev:.0f} s ({done / (now - w_prev):.3g}{u} of simulated time per wall "
                      f"second) reaching time.t_end = {t_end:g}{u} takes {hours} hours; the smallest step "
                      f"({self.dt_last:.3g}{u}) is set by {what}. {fix}.")
 
@@ -779,7 +785,7 @@ class Simulation:
         self._wall0 = _time.perf_counter()
         self._last_ckpt_wall = self._wall0
         self._last_status = self._wall0
-        self._t_proc0, self._pace_warned, self._pace_checked = self.t, False, self._wall0
+        self._pace_warned, self._pace_checked, self._pace_mark = False, self._wall0, (self.t, None)
         t_end = float(cfg["time"]["t_end"])
         ck_wall = float(cfg["output"]["checkpoint_wall_s"])
         self.diag = DiagnosticsWriter(os.path.join(self.outdir, "diagnostics.csv"),

@@ -267,7 +267,7 @@ def test_a_crawling_run_names_what_sets_its_step(tmp_path, monkeypatch):
     sim.max_steps = 3
     assert sim.run().exit_code == 0
     log = open(tmp_path / "crawl" / "log.txt").read()
-    assert "warning: at the pace so far" in log and "set by sink id 1000000" in log, log
+    assert "warning: at the pace of the last" in log and "set by sink id 1000000" in log, log
     assert "give them larger radii in the file" in log   # (sinks are off: the config radius does not apply)
 
 
