@@ -437,9 +437,8 @@ class Simulation:
 
     def _check_pace(self, t_end: float) -> None:
         """Once per process: if the pace of the last interval projects more than a day of wall
-        time to t_end,
-        say so and name what sets the smallest step (a run can crawl without ever reaching
-        integrator.dt_min, e.g. sinks with a tiny accretion radius)."""
+        time to t_end, say so and name what sets the smallest step (a run can crawl without
+        ever reaching integrator.dt_min, e.g. sinks with a tiny accretion radius)."""
         now = _time.perf_counter()
         if self._pace_warned or now - self._wall0 < self.CRAWL_AFTER_S or now - self._pace_checked < self.CRAWL_EVERY_S:
             return
