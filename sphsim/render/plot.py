@@ -164,7 +164,7 @@ def plot_diagnostics(csv_path: str, out_dir: str, units=None) -> list[str]:
                 axs[1].plot(t, d["mass"], "k--", lw=0.8, label="total (gas + sinks)")
             axs[1].set_ylabel(_ulab("mass", units, "mass"))
             axs[1].set_ylim(bottom=0)
-            axs[1].legend(loc="upper left", fontsize=8, framealpha=0.8)
+            axs[1].legend(loc="center left", fontsize=8, framealpha=0.8)   # clear of the total at the top
         axs[-1].set_xlabel(tlab)
         pngs.append(_save(plt, fig, os.path.join(out_dir, "sinks.png")))
     return pngs
