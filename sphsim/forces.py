@@ -260,7 +260,9 @@ class ForceCalculator:
                 self.ndim, self.kid, self.box, visc_form=0 if v["form"] == "signal" else 1, beta=float(v["beta"]),
                 balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u, **rows)
             acc += a_h
-            gas.dudt = dudt if e["type"] == "adiabatic" else np.zeros(n)
+            # du/dt of every EOS: only adiabatic gas integrates it into u; for the others it
+            # gives the heat they radiate (``heating``, the energy budget)
+            gas.dudt = dudt
             gas.vsig, gas.divv = vsig, divv
             gas.curlv = curlv
             if act is None:
@@ -467,6 +469,126 @@ class ForceCalculator:
             a_ss, p_ss = Gm.gravity_direct(sinks.pos, sinks.mass, seps, self.G)
             sinks.acc += a_ss
             sinks.pot += p_ss
+
+    def sink_event_gravity(self, gas, targets, removed, sinks_old, sinks_new) -> None:
+        """Gravity after a sink event between synchronisation points (individual time steps):
+        the active survivors ``targets`` (indices into ``gas``, the surviving gas) are about
+        to take their opening half kicks with accelerations computed before the event, and
+        the sinks their next kick; without this, gas next to a sink kept the pull of the
+        particles just accreted (with their small softening) and of the lighter sink for
+        half a step, which in configs/protostar.yaml lost 4% of the total energy (the
+        diagnostics' energy budget) where global steps, which evaluate all forces again
+        after an event, lose 0.x%.
+
+        For the targets, exactly (direct sums, pair softening max(eps_i, eps_j)):
+
+            a_i += a(new sinks) - a(old sinks) - a(removed gas),   and so phi_i;
+
+        the sinks' own accelerations are summed afresh by direct summation over the surviving
+        gas and the other sinks (plus the external field).  ``removed``: ``(pos, mass, eps)``
+        of the gas the event took out.  Hydro forces are not corrected (the removed
+        particles' pressure on their neighbours inside the accretion sphere's surroundings
+        acts half a step longer)."""
+        if not self.gravity:
+            return
+        from sphsim.physics import gravity as Gm
+        G = self.G
+        t = np.asarray(targets, dtype=np.int64)
+        eps = self.softening(gas)
+        if t.size:
+            tp, te = gas.pos[t], eps[t]
+            da = np.zeros((t.size, 3))
+            dp = np.zeros(t.size)
+            rp, rm, re = removed
+            if rm.size:
+                a, p = Gm.gravity_direct_at(rp, rm, re, tp, te, G)
+                da -= a
+                dp -= p
+            if sinks_old.n:
+                a, p = Gm.gravity_direct_at(sinks_old.pos, sinks_old.mass, self.sink_softening(sinks_old), tp, te, G)
+                da -= a
+                dp -= p
+            if sinks_new.n:
+                a, p = Gm.gravity_direct_at(sinks_new.pos, sinks_new.mass, self.sink_softening(sinks_new), tp, te, G)
+                da += a
+                dp += p
+            if self.ndim == 2:
+                da[:, 2] = 0.0
+            gas.acc[t] += da
+            gas.pot[t] += dp
+        if sinks_new.n:
+            seps = self.sink_softening(sinks_new)
+            acc = np.zeros((sinks_new.n, 3))
+            pot = np.zeros(sinks_new.n)
+            if gas.n:
+                acc, pot = Gm.gravity_direct_at(gas.pos, gas.mass, eps, sinks_new.pos, seps, G)
+            if sinks_new.n > 1:
+                a, p = Gm.gravity_direct(sinks_new.pos, sinks_new.mass, seps, G)
+                acc = acc + a
+                pot = pot + p
+            if self.ext is not None:
+                from sphsim.physics import potentials
+                a, p = potentials.external_acceleration(self.ext_id, self.ext_params, sinks_new.pos, G)
+                acc = acc + a
+                self.pot_ext_sinks = p
+            if self.ndim == 2:
+                acc[:, 2] = 0.0
+            sinks_new.acc, sinks_new.pot = acc, pot
+
+    def set_energy(self, rest_pos, rest_mass, rest_eps, pos, vel, mass, eps, w) -> float:
+        """Every term of the total energy that involves the particles X (positions ``pos``,
+        velocities, masses, softenings ``eps``, specific thermal energies ``w``) given the
+        other particles R (``rest_*``):
+
+            E_X = sum_x m_x (v_x^2 / 2 + w_x + phi_ext(x)) + sum_x m_x phi_R(x)
+                  + 1/2 sum_{x != y in X} m_x phi_y(x),
+
+        so that E(R + X) = E(R) + E_X; phi by direct summation with the pair softening
+        max(eps_i, eps_j) of the force calculation.  The energy a sink event (accretion,
+        creation, merging) takes out of the system is E_X before minus E_X after, with X the
+        particles it changes (the removed gas and the sinks) and R the untouched gas.  The
+        run's own E_pot comes from the tree (relative error ~ 1e-3 at theta = 0.7), so the two
+        agree to that accuracy."""
+        m = np.asarray(mass, dtype=np.float64)
+        if m.shape[0] == 0:
+            return 0.0
+        v = np.asarray(vel, dtype=np.float64)
+        e = 0.5 * float(np.sum(m * np.sum(v * v, axis=1))) + float(np.sum(m * np.asarray(w, dtype=np.float64)))
+        if self.gravity:
+            from sphsim.physics import gravity as Gm
+            if np.shape(rest_mass)[0]:
+                _, p = Gm.gravity_direct_at(rest_pos, rest_mass, rest_eps, pos, eps, self.G)
+                e += float(np.sum(m * p))
+            if m.shape[0] > 1:
+                _, p = Gm.gravity_direct(pos, m, eps, self.G)
+                e += 0.5 * float(np.sum(m * p))
+        if self.ext is not None:
+            from sphsim.physics import potentials
+            _, p = potentials.external_acceleration(self.ext_id, self.ext_params, pos, self.G)
+            e += float(np.sum(m * p))
+        return e
+
+    @property
+    def radiates(self) -> bool:
+        """True when the gas radiates its viscous heat (hydro with a barotropic or isothermal
+        EOS: ``heating`` is then needed for the energy budget)."""
+        return bool(self.hydro and self.ecfg["type"] != "adiabatic")
+
+    def heating(self, gas: ParticleState, idx) -> np.ndarray:
+        """m_i D_i of the particles ``idx``: the heating that a barotropic or isothermal gas
+        radiates away (diagnostics ``e_radiated``),
+
+            D_i = du_i/dt + (P_i / rho_i) (div v)_i,
+
+        du/dt being the full SPH energy equation (module hydro) and -(P/rho) div v its
+        compressional part, which the barotropic thermal energy w(rho) already follows
+        (dw/dt = P / rho^2 drho/dt = -(P / rho) div v, with the grad-h div v of Price 2012
+        eq. 100, the same neighbour sum): what remains is the viscous (and conductive)
+        heating, 0 in smooth flow.  Only meaningful when ``radiates``."""
+        rho = gas.rho[idx]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pr = np.where(rho > 0.0, gas.P[idx] / rho, 0.0)
+        return gas.mass[idx] * (gas.dudt[idx] + pr * gas.divv[idx])
 
     def potential_energy(self, gas: ParticleState, sinks: SinkState) -> float:
         """E_pot = 1/2 sum m_i phi_i (self-gravity, pairs counted twice) + sum m_i phi_ext,i."""

@@ -28,6 +28,7 @@ from sphsim.io import checkpoint as ckpt
 from sphsim.io.diagnostics import DiagnosticsWriter, conserved
 from sphsim.io.snapshot import SnapshotError, write_snapshot
 from sphsim.physics.parallel import SMALL_SUBSTEP, one_thread
+from sphsim.physics.sinks import near_removed
 from sphsim.state import ParticleState, SinkState
 from sphsim.units import make_units
 
@@ -275,6 +276,11 @@ class Simulation:
         self._dts_last = None
         self.woken = 0  # particles woken by the time-step limiter (this process)
         self.resumed = False
+        # the energy budget (diagnostics e_sinks, e_radiated): the energy taken out by sink
+        # events, and the heat a barotropic or isothermal gas radiates away
+        self.e_sinks = 0.0
+        self.e_radiated = 0.0
+        self._event_updates = 0  # re-evaluated neighbours of gas accreted between synchronisation points
 
     def _restore(self) -> None:
         path = ckpt.latest_checkpoint(self.ckpt_dir)
@@ -293,6 +299,8 @@ class Simulation:
         self.e0, self.wall_before, self.updates = sc["e0"], sc["wall"], sc.get("updates", 0)
         # checkpoints from before the bound existed: count it from this resume on
         self.updates_bound = float(sc.get("updates_bound", 0.0))
+        self.e_sinks = float(sc.get("e_sinks", 0.0))
+        self.e_radiated = float(sc.get("e_radiated", 0.0))
         self._bound_updates0 = int(sc.get("updates_bound_from", 0)) if "updates_bound" in sc else self.updates
         self.box = np.array(sc["box"])
         self._restore_snapshot_schedule(sc, old_yaml)
@@ -356,7 +364,8 @@ class Simulation:
                   snap_t0=self.snap_t0, snap_k0=self.snap_k0, snap_dt=self._snap_dt, last_snap_t=self.last_snap_t,
                   dt_last=self.dt_last, next_id=self.next_id, e0=self.e0, wall=self.wall(),
                   updates=self.updates, updates_bound=self.updates_bound,
-                  updates_bound_from=self._bound_updates0, box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
+                  updates_bound_from=self._bound_updates0, e_sinks=self.e_sinks, e_radiated=self.e_radiated,
+                  box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
         self.diag.flush()
         p = ckpt.write_checkpoint(self.ckpt_dir, self.step, self.gas, self.sinks, sc, self.config_yaml)
         self._last_ckpt_wall = _time.perf_counter()
@@ -372,13 +381,16 @@ class Simulation:
         if self.e0 is None:
             self.e0 = c["e_tot"]
         err = abs(c["e_tot"] - self.e0) / abs(self.e0) if self.e0 != 0 else abs(c["e_tot"])
+        closed = c["e_tot"] + self.e_sinks + self.e_radiated
+        err_b = abs(closed - self.e0) / abs(self.e0) if self.e0 != 0 else abs(closed)
         row = dict(step=self.step, time=self.t, dt=dt, n_gas=self.gas.n, n_sink=self.sinks.n, wall_s=self.wall(),
                    energy_error=err, n_active=self.gas.n if self._block_info is None else self._block_info[0],
                    n_substeps=1 if self._block_info is None else self._block_info[1],
                    max_rung=0 if self._block_info is None else self._block_info[2],
                    rho_max=float(self.gas.rho.max()) if self.gas.n else 0.0,
                    h_min=float(self.gas.h.min()) if self.gas.n else 0.0,
-                   m_sink=float(self.sinks.mass.sum()))
+                   m_sink=float(self.sinks.mass.sum()), e_sinks=self.e_sinks, e_radiated=self.e_radiated,
+                   energy_budget_error=err_b)
         row.update(c)
         return row
 
@@ -527,6 +539,9 @@ class Simulation:
     def do_step(self, dt: float) -> None:
         g, nd = self.gas, self.ndim
         t_int = _time.perf_counter()
+        rad = self.forces.radiates
+        if rad:   # the radiated heat, integrated as the KDK kicks integrate u (trapezoidal)
+            self.e_radiated += 0.5 * dt * float(np.sum(self.forces.heating(g, slice(None))))
         integrate.kick(g.vel, g.acc, 0.5 * dt, nd)
         if self.adiabatic and self.hydro:
             g.u += 0.5 * dt * g.dudt
@@ -544,6 +559,8 @@ class Simulation:
         t_int = _time.perf_counter() - t_int
         self.compute_forces(vel=vpred, u=upred)
         t1 = _time.perf_counter()
+        if rad:
+            self.e_radiated += 0.5 * dt * float(np.sum(self.forces.heating(g, slice(None))))
         integrate.kick(g.vel, g.acc, 0.5 * dt, nd)
         if self.adiabatic and self.hydro:
             g.u += 0.5 * dt * g.dudt
@@ -613,7 +630,13 @@ class Simulation:
         integrate.kick_active(g.vel, g.acc, 0.5 * dt_i, allmask, nd)
         if hyd_u:
             g.u += 0.5 * dt_i * g.dudt
+        # the radiated heat (barotropic / isothermal gas), integrated as the kicks integrate u
+        # (the wake-up's correction of an opening kick is not mirrored: docs/sinks.md)
+        rad = self.forces.radiates
+        if rad:
+            self.e_radiated += float(np.sum(self.forces.heating(g, slice(None)) * (0.5 * dt_i)))
         tick, nsub, upd = 0, 0, 0
+        self._event_updates = 0
         while tick < nt:
             tend = tbeg + length
             nxt = int(min(int(tend.min()), tick + sink_len))
@@ -645,6 +668,9 @@ class Simulation:
                 integrate.kick_active(g.vel, g.acc, half, active, nd)
                 if hyd_u:
                     g.u[active] += half[active] * g.dudt[active]
+                if rad:
+                    ai = np.flatnonzero(active)
+                    self.e_radiated += float(np.sum(self.forces.heating(g, ai) * half[ai]))
                 if self.sinks.n:
                     integrate.kick(self.sinks.vel, self.sinks.acc, 0.5 * dt_sub, nd)
                 if self.hydro and self.tdep_alpha:
@@ -680,6 +706,8 @@ class Simulation:
                     # particles (before the wake-up, which changes only inactive ones)
                     bound += integrate.open_steps(idx, rung, length, dts_a, tau, R, g.vel, g.acc, g.u,
                                                   g.dudt, hyd_u, nd)
+                    if rad:
+                        self.e_radiated += float(np.sum(self.forces.heating(g, idx) * (0.5 * tau * length[idx])))
                     if ic["wakeup"] and lists is not None:
                         self.woken += integrate.wake_up(rung, length, tbeg, idx, active, lists, nxt, R, tau,
                                                         g.vel, g.acc, g.u if hyd_u else None, g.dudt, nd)
@@ -693,6 +721,7 @@ class Simulation:
         self.t += block_dt
         self.step += 1
         self.dt_last = block_dt
+        upd += self._event_updates   # they cost force evaluations too
         self.updates += upd
         self.updates_bound += bound
         self._block_info = (upd, nsub, int(rung.max()) if g.n else 0)
@@ -721,13 +750,52 @@ class Simulation:
         t1 = _time.perf_counter()
         sm = self.sink_model
         ids0, counters = self.sinks.ids.copy(), (sm.n_created, sm.n_accreted, sm.n_merged)
+        gas0, sinks0 = self.gas, self.sinks
         self.gas, self.sinks, self.next_id, changed = self.sink_model.apply(
             self.gas, self.sinks, self.next_id, self.forces, self.box)
         if changed:
+            # the energy the event took out, as the diagnostics measure it: E of the old state
+            # (its forces are fresh) minus E after the forces below
+            e_before = self.total_energy(gas0, sinks0)
             self._log_sink_events(ids0, counters, self.sinks, self.t)
         self.phase_seconds["sinks"] = self.phase_seconds.get("sinks", 0.0) + _time.perf_counter() - t1
         if changed:
             self.compute_forces()
+            self.e_sinks += e_before - self.total_energy(self.gas, self.sinks)
+
+    def total_energy(self, gas, sinks) -> float:
+        """E_kin + E_therm + E_pot of the diagnostics (the potentials of the last force
+        evaluation, which must be that of ``gas``)."""
+        return conserved(gas, sinks, self.forces.thermal_specific(gas),
+                         self.forces.potential_energy(gas, sinks))["e_tot"]
+
+    def _sink_event_energy(self, gas, sinks, keep, sinks_new) -> float:
+        """Energy a sink event took out of the system (diagnostics ``e_sinks``): E_X before
+        minus E_X after (``ForceCalculator.set_energy``), X = the gas particles the event
+        removed and all sinks, the rest being the surviving gas (``keep``: their indices into
+        ``gas``; None: none removed).  Accretion is inelastic (the kinetic energy of the
+        relative motion, the accreted thermal energy and the binding inside the accretion
+        radius leave), so this is mostly positive.  ``gas`` holds the velocities and
+        energies the event used (predicted ones between synchronisation points)."""
+        F = self.forces
+        n = gas.n
+        if keep is None:
+            keep = np.arange(n, dtype=np.int64)
+        gone = np.ones(n, dtype=np.bool_)
+        gone[keep] = False
+        rem = np.flatnonzero(gone)
+        eps = F.softening(gas) if F.gravity else np.zeros(n)
+        w = F.thermal_specific(gas)
+        rest = (gas.pos[keep], gas.mass[keep], eps[keep])
+        ss0 = F.sink_softening(sinks) if sinks.n else np.zeros(0)
+        before = F.set_energy(*rest, np.concatenate([gas.pos[rem], sinks.pos]),
+                              np.concatenate([gas.vel[rem], sinks.vel]),
+                              np.concatenate([gas.mass[rem], sinks.mass]), np.concatenate([eps[rem], ss0]),
+                              np.concatenate([w[rem], np.zeros(sinks.n)]))
+        after = F.set_energy(*rest, sinks_new.pos, sinks_new.vel, sinks_new.mass,
+                             F.sink_softening(sinks_new) if sinks_new.n else np.zeros(0),
+                             np.zeros(sinks_new.n))
+        return before - after
 
     def _log_sink_events(self, ids0, counters, sinks, t: float) -> None:
         """A log line for each sink formed and each merger, at the time it happened (the
@@ -766,6 +834,7 @@ class Simulation:
                                                   tau, hyd_u)
         counters = (sm.n_created, sm.n_accreted, sm.n_merged)
         ids0 = self.sinks.ids.copy()
+        sinks0 = self.sinks
         gas, sinks, next_id, changed = sm.apply(gp, self.sinks, self.next_id, self.forces, self.box,
                                                 active=active)
         keep = sm.last_keep
@@ -773,6 +842,7 @@ class Simulation:
             sm.n_created, sm.n_accreted, sm.n_merged = counters
             changed = False
         if changed:
+            self.e_sinks += self._sink_event_energy(gp, self.sinks, keep, sinks)
             self._log_sink_events(ids0, counters, sinks, self.t + nxt * tau)
             if keep is None:
                 keep = np.arange(n_old)
@@ -780,8 +850,51 @@ class Simulation:
             gas.u = np.ascontiguousarray(g.u[keep])
             self.gas, self.sinks, self.next_id = gas, sinks, next_id
             self.forces.drop_particles(keep, n_old, gas)
+            self._after_substep_event(g, gp, gas, keep, active, sinks0, sinks, tbeg, nxt, tau)
         self.phase_seconds["sinks"] = self.phase_seconds.get("sinks", 0.0) + _time.perf_counter() - t1
         return keep if changed else None
+
+    def _after_substep_event(self, g, gp, gas, keep, active, sinks0, sinks, tbeg, nxt, tau) -> None:
+        """Forces after a sink event between synchronisation points: the active survivors
+        are about to take their opening half kicks, and the sinks their next kick, with
+        forces computed before the event.  Global steps evaluate every force again after an
+        event; here (i) the gravity of every active survivor and of the sinks is corrected
+        for the gas removed and the sinks changed (``ForceCalculator.sink_event_gravity``,
+        direct sums), and (ii) the active survivors that had a removed particle in their SPH
+        sums (``sinks.near_removed``) get density, hydro and gravity evaluated again.
+        With the forces left stale (the pressure and pull of the accreted gas acting on its
+        neighbours for the rest of their half step), the cold collapse of
+        tests/test_energy_budget.py (N = 600) closed its energy budget to 4.0%, with them
+        up to date to 1.2% (global steps 1.3%), for 19% more particle updates;
+        configs/protostar.yaml's budget is 2.1% either way (global steps 1.9%), for 0.8%
+        more updates.  The re-evaluations count as particle updates.  ``g``: the gas before the event,
+        ``gp``: it with the velocities and energies predicted to now, ``gas``: the
+        survivors (``keep``: their indices into ``g``)."""
+        n_old = g.n
+        gone = np.ones(n_old, dtype=np.bool_)
+        gone[keep] = False
+        rem = np.flatnonzero(gone)
+        F = self.forces
+        eps_old = F.softening(g) if F.gravity else np.zeros(n_old)
+        act_new = np.flatnonzero(active[keep])
+        F.sink_event_gravity(gas, act_new, (g.pos[rem], g.mass[rem], eps_old[rem]), sinks0, sinks)
+        if not (self.hydro and rem.size and act_new.size):
+            return
+        near = near_removed(gas.pos[act_new], gas.h[act_new], g.pos[rem], g.h[rem], self.box)
+        if not near.any():
+            return
+        sel = act_new[near]
+        m = np.zeros(gas.n, dtype=np.bool_)
+        m[sel] = True
+        self._event_updates += int(sel.size)
+        w0 = F.thermal_specific(gas)[sel]
+        self.compute_forces(vel=np.ascontiguousarray(gp.vel[keep]), u=np.ascontiguousarray(gp.u[keep]), active=m,
+                            since=(nxt - tbeg[keep]) * tau if self.cfg["integrator"]["predict"] else None,
+                            refit=True)
+        # their density sums lost the removed particles, and with them their thermal energy
+        # changed: part of what the event took out (as the full evaluation after a
+        # synchronised event measures it, ``_apply_sinks``)
+        self.e_sinks += float(np.sum(gas.mass[sel] * (w0 - F.thermal_specific(gas)[sel])))
 
     def _neighbour_lists(self, query):
         """Gather lists (r < H_i) of particles ``query`` from the current tree, or None when

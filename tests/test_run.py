@@ -175,15 +175,15 @@ def test_resume_of_a_run_with_fewer_diagnostics_columns_keeps_its_columns(tmp_pa
     assert r.returncode == 0, r.stderr
     path = os.path.join(out, "diagnostics.csv")
     lines = open(path).read().splitlines()
-    assert lines[0].endswith(",m_sink")
-    with open(path, "w") as f:   # as an older sphsim wrote it
-        f.write("\n".join(ln.rsplit(",", 1)[0] for ln in lines) + "\n")
+    assert lines[0].endswith(",m_sink,e_sinks,e_radiated,energy_budget_error")
+    with open(path, "w") as f:   # as an older sphsim wrote it (without these four)
+        f.write("\n".join(",".join(ln.split(",")[:-4]) for ln in lines) + "\n")
     r = cli("run", cfg, "--out", out, *base, "--resume", "--max-steps", "6")
     assert r.returncode == 0, r.stderr
     rows = open(path).read().splitlines()
     assert all(len(x.split(",")) == len(rows[0].split(",")) for x in rows)
     d = read_diagnostics(path)
-    assert "m_sink" not in d and list(d["step"]) == list(range(7))
+    assert "m_sink" not in d and "e_sinks" not in d and list(d["step"]) == list(range(7))
 
 
 def test_resume_of_a_run_that_predates_a_key_continues_as_it_started(tmp_path, cli):

@@ -4,7 +4,12 @@ Columns (INTERFACE.md order, more may follow):
 step,time,dt,n_gas,n_sink,mass,e_kin,e_therm,e_pot,e_tot,px,py,pz,lx,ly,lz,wall_s, then
 energy_error (|E - E0| / |E0|, E0 at step 0), n_active (particle updates in the step),
 rho_max, h_min, n_substeps and max_rung (individual time steps: substeps in the block, deepest rung),
-m_sink (the mass in sinks). A resumed run keeps the columns its file started with.
+m_sink (the mass in sinks), then the energy budget: e_sinks (the energy taken out by sink
+creation, accretion and mergers since step 0, ``Simulation._sink_event_energy``), e_radiated
+(the viscous heat that a barotropic or isothermal gas radiates away since step 0,
+``ForceCalculator.heating``; 0 for adiabatic gas, which keeps it in u) and
+energy_budget_error = |e_tot + e_sinks + e_radiated - E0| / |E0|, the integration error alone.
+A resumed run keeps the columns its file started with.
 """
 from __future__ import annotations
 
@@ -15,7 +20,7 @@ from numba import njit
 
 COLUMNS = ["step", "time", "dt", "n_gas", "n_sink", "mass", "e_kin", "e_therm", "e_pot", "e_tot",
            "px", "py", "pz", "lx", "ly", "lz", "wall_s", "energy_error", "n_active", "rho_max", "h_min",
-           "n_substeps", "max_rung", "m_sink"]
+           "n_substeps", "max_rung", "m_sink", "e_sinks", "e_radiated", "energy_budget_error"]
 
 
 @njit(cache=True)

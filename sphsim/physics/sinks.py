@@ -481,6 +481,29 @@ def _merge(spos, svel, smass, sracc, sspin, sids, G, box):
     return alive
 
 
+@njit(cache=True)
+def near_removed(pos, h, rpos, rh, box):
+    """For each particle i: is some removed particle r within max(H_i, H_r) (minimum image
+    where box > 0), i.e. did r enter i's SPH sums?  O(len(pos) x len(rpos)), for the few
+    particles a sink event removes (the engine re-evaluates those neighbours' forces)."""
+    n = pos.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        for r in range(rpos.shape[0]):
+            d2 = 0.0
+            for k in range(3):
+                dx = pos[i, k] - rpos[r, k]
+                L = box[k]
+                if L > 0.0 and abs(dx) > 0.5 * L:
+                    dx -= L * np.rint(dx / L)
+                d2 += dx * dx
+            hh = max(h[i], rh[r])
+            if d2 < hh * hh:
+                out[i] = True
+                break
+    return out
+
+
 # ----------------------------------------------------------------------------- model
 class SinkModel:
     """Sink creation, accretion and merging applied after each full step (see module doc).

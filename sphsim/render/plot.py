@@ -3,7 +3,9 @@
 Run directory (DIR/diagnostics.csv, columns per INTERFACE.md), written to DIR/plots/:
 
 * ``energy.png``   e_kin, e_therm, e_pot, e_tot vs time, and the relative energy error
-  ``|E(t) - E(0)| / |E(0)|`` (log scale);
+  ``|E(t) - E(0)| / |E(0)|`` (log scale); for runs with sinks or a barotropic / isothermal
+  gas also the closed budget E = e_tot + e_sinks + e_radiated (dashed), whose error is the
+  integration error alone;
 * ``momentum.png`` linear momentum error ``|p(t) - p(0)| / (M v_scale)`` with
   ``v_scale = sqrt(2 max(e_kin) / M)`` (or 1 when nothing moves), and angular momentum error
   ``|L(t) - L(0)| / |L(0)|`` (absolute when L(0) = 0);
@@ -86,6 +88,10 @@ def conservation_errors(d: dict) -> dict:
     E0 = E[0]
     dE = np.abs(E - E0) / (abs(E0) if E0 != 0 else max(np.max(np.abs(E)), 1e-300))
     res = {"energy": dE}
+    if "e_sinks" in d and "e_radiated" in d and (np.any(d["e_sinks"]) or np.any(d["e_radiated"])):
+        # the energy budget: sinks' events and radiated heat added back (diagnostics.py)
+        Eb = E + d["e_sinks"] + d["e_radiated"]
+        res["budget"] = np.abs(Eb - E0) / (abs(E0) if E0 != 0 else max(np.max(np.abs(E)), 1e-300))
     if all(k in d for k in ("px", "py", "pz")):
         p = np.stack([d["px"], d["py"], d["pz"]], axis=1)
         M = d["mass"] if "mass" in d else np.ones_like(E)
@@ -131,10 +137,17 @@ def plot_diagnostics(csv_path: str, out_dir: str, units=None) -> list[str]:
     plt, fig, (a0, a1) = _fig(2)
     for k, style in (("e_kin", "-"), ("e_therm", "-"), ("e_pot", "-"), ("e_tot", "k-")):
         a0.plot(t, d[k], style, label=k)
+    budget = "budget" in err
+    if budget:   # what sinks took out and the gas radiated, added back
+        a0.plot(t, d["e_tot"] + d["e_sinks"] + d["e_radiated"], "k--", lw=1.0,
+                label="e_tot + e_sinks\n+ e_radiated")
     a0.set_ylabel(_ulab("energy", units, "energy"))
     # beside the curves, not over them
     a0.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, frameon=False)
-    a1.semilogy(t, _pos(err["energy"]))
+    a1.semilogy(t, _pos(err["energy"]), label="E = e_tot")
+    if budget:
+        a1.semilogy(t, _pos(err["budget"]), "k--", lw=1.0, label="E = e_tot + e_sinks + e_radiated")
+        a1.legend(loc="lower right", fontsize=7, framealpha=0.8)
     a1.set_ylabel("|E - E0| / |E0|")
     a1.set_xlabel(tlab)
     pngs.append(_save(plt, fig, os.path.join(out_dir, "energy.png")))

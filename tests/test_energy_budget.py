@@ -1,0 +1,130 @@
+"""The energy budget of the diagnostics: e_sinks (energy taken out by sink events), e_radiated
+(the viscous heat a barotropic or isothermal gas radiates) and energy_budget_error."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from sphsim.config import resolve
+from sphsim.forces import ForceCalculator
+from sphsim.physics.gravity import gravity_direct
+from sphsim.physics.potentials import external_acceleration
+from sphsim.state import ParticleState, SinkState
+
+
+def _forces(**phys):
+    cfg = resolve({"scenario": "uniform_sphere", "units": "code", "physics": phys})
+    return ForceCalculator(cfg, 1.0, np.zeros(3))
+
+
+def _energy(fc, pos, vel, mass, eps, w):
+    """Total energy by one direct sum over all particles (the reference)."""
+    e = 0.5 * np.sum(mass * np.sum(vel ** 2, axis=1)) + np.sum(mass * w)
+    e += 0.5 * np.sum(mass * gravity_direct(pos, mass, eps, fc.G)[1])
+    if fc.ext is not None:
+        e += np.sum(mass * external_acceleration(fc.ext_id, fc.ext_params, pos, fc.G)[1])
+    return e
+
+
+@pytest.mark.parametrize("ext", [None, {"type": "hernquist", "mass": 3.0, "a": 0.5}])
+def test_set_energy_is_the_total_energy_the_set_adds(ext):
+    """E(R + X) - E(R) = set_energy(R; X): kinetic, thermal, external, the cross terms with R
+    and the pairs inside X, each once, with the pair softening max(eps_i, eps_j)."""
+    fc = _forces(gravity={"softening": 0.01}, hydro={"enabled": False}, external_potential=ext)
+    rng = np.random.default_rng(4)
+    n, k = 60, 7
+    pos = rng.normal(size=(n + k, 3))
+    vel = rng.normal(size=(n + k, 3))
+    mass = rng.uniform(0.5, 1.5, n + k) / n
+    eps = rng.uniform(0.01, 0.3, n + k)
+    w = rng.uniform(0.0, 2.0, n + k)
+    whole = _energy(fc, pos, vel, mass, eps, w)
+    rest = _energy(fc, pos[:n], vel[:n], mass[:n], eps[:n], w[:n])
+    ex = fc.set_energy(pos[:n], mass[:n], eps[:n], pos[n:], vel[n:], mass[n:], eps[n:], w[n:])
+    assert abs((whole - rest) - ex) < 1e-12 * abs(whole)
+    # and the set alone (no rest) is its own energy
+    alone = fc.set_energy(np.zeros((0, 3)), np.zeros(0), np.zeros(0), pos[n:], vel[n:], mass[n:], eps[n:], w[n:])
+    assert abs(alone - _energy(fc, pos[n:], vel[n:], mass[n:], eps[n:], w[n:])) < 1e-13
+
+
+def _clump(n=400, seed=2):
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-1.0, 1.0, size=(3 * n, 3))
+    pos = pos[np.sum(pos ** 2, axis=1) < 1.0][:n]
+    vel = -0.8 * pos + 0.2 * rng.normal(size=pos.shape)   # converging, with noise: viscosity acts
+    gas = ParticleState.from_arrays(pos, vel, np.full(pos.shape[0], 1.0 / pos.shape[0]),
+                                    u=np.full(pos.shape[0], 0.1), h=np.full(pos.shape[0], 0.3))
+    return gas
+
+
+@pytest.mark.parametrize("eos", ["isothermal", "barotropic"])
+def test_radiated_heat_is_the_work_viscosity_takes_from_the_motion(eos):
+    """Viscosity conserves energy pairwise in continuous time: the kinetic energy it removes,
+    -sum m v . a_visc, is the heat sum m_i D_i that ``heating`` counts (D = du/dt + (P/rho)
+    div v); without viscosity D vanishes (du/dt is then the compressional term alone)."""
+    sinks = SinkState.empty(0)
+    acc, heat = {}, {}
+    for alpha in (0.0, 1.0):
+        fc = _forces(gravity={"enabled": False}, eos={"type": eos, "cs": 0.3, "rho_crit": 1.0},
+                     viscosity={"alpha": alpha, "switch": "none"})
+        gas = _clump()
+        gas.alpha[:] = alpha   # the per-particle viscosity coefficient (the engine sets it)
+        fc.compute(gas, sinks)
+        acc[alpha] = gas.acc.copy()
+        heat[alpha] = fc.heating(gas, slice(None))
+        assert fc.radiates
+    scale = np.sum(np.abs(gas.mass * gas.P / gas.rho * gas.divv))   # the compressional power
+    assert np.max(np.abs(heat[0.0])) < 1e-10 * scale
+    a_visc = acc[1.0] - acc[0.0]
+    kin = float(np.sum(gas.mass * np.sum(gas.vel * a_visc, axis=1)))
+    assert kin < 0 < float(np.sum(heat[1.0]))
+    assert abs(kin + float(np.sum(heat[1.0]))) < 1e-9 * abs(kin)
+    assert not _forces(gravity={"enabled": False}).radiates   # adiabatic gas keeps its heat in u
+
+
+COLD = """
+scenario: uniform_sphere
+units: code
+initial_conditions: {{n_particles: {n}, seed: 3, internal_energy: 0.015, placement: close_packed}}
+physics:
+  gravity: {{softening: 0.01}}
+  eos: {{type: isothermal, cs: 0.1}}
+  sinks: {{enabled: true, density_threshold: 20.0, accretion_radius: 0.1}}
+integrator: {{timesteps: {ts}}}
+time: {{t_end: 1.6}}
+output: {{snapshot_dt: 0.2}}
+"""
+
+
+def _cold_run(tmp_path, n, ts, env=None):
+    from sphsim.config import load_config
+    from sphsim.simulation import Simulation
+    p = tmp_path / f"cold_{ts}.yaml"
+    p.write_text(COLD.format(n=n, ts=ts))
+    out = str(tmp_path / f"cold_{ts}")
+    sim = Simulation(load_config(str(p)), out, log_stdout=False)
+    assert sim.run().exit_code == 0
+    return sim, np.genfromtxt(os.path.join(out, "diagnostics.csv"), delimiter=",", names=True)
+
+
+@pytest.mark.parametrize("ts", ["global", "individual"])
+def test_cold_collapse_onto_a_sink_closes_its_energy_budget(tmp_path, ts):
+    """An isothermal cloud collapses and is accreted by one sink. The total energy is far from
+    conserved (energy_error ~ 1: accretion takes out the binding energy of the gas inside
+    the accretion sphere, the shocked gas radiates), but e_tot + e_sinks + e_radiated is,
+    to the integration error: measured 1.33% (global) and 1.20% (individual steps) at N =
+    600, 1.33% / 1.51% at N = 1000.  With individual steps that needs the forces of the
+    active neighbours of accreted gas evaluated again before their opening kicks
+    (``Simulation._after_substep_event``): without that the budget was off by 5.1% at N =
+    600."""
+    sim, d = _cold_run(tmp_path, 600, ts)
+    assert sim.sinks.n == 1 and sim.gas.n < 60
+    assert d["energy_error"][-1] > 0.5
+    assert d["e_sinks"][-1] < -1.0 and d["e_radiated"][-1] > 1.0   # both large against E0 = -0.6
+    assert np.max(d["energy_budget_error"]) < 0.03
+    e0 = d["e_tot"][0]
+    closed = d["e_tot"] + d["e_sinks"] + d["e_radiated"]
+    np.testing.assert_allclose(np.abs(closed - e0) / abs(e0), d["energy_budget_error"], rtol=1e-12, atol=1e-15)
+    assert d["e_sinks"][0] == 0 and d["e_radiated"][0] == 0
