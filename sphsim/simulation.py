@@ -66,6 +66,7 @@ class Simulation:
         self.phash = physics_hash(cfg)
         self._interrupted = False
         self._in_step = False
+        self._pre = None
         self.phase_seconds: dict = {}
         self.adiabatic = cfg["physics"]["eos"]["type"] == "adiabatic"
         self.hydro = cfg["physics"]["hydro"]["enabled"]
@@ -119,14 +120,25 @@ class Simulation:
 
     def _prepare_dir(self, resume: bool, overwrite: bool) -> None:
         d = self.outdir
+        if any(os.path.isfile(os.path.join(d, f)) for f in ("summary.csv", "sweep.log")):
+            raise ConfigError(f"output directory '{d}' holds a parameter sweep (summary.csv, sweep.log), not a run; "
+                              f"choose another --out (a sweep's points are its subdirectories)")
         # a run is there once it wrote a snapshot or a checkpoint; a start that failed on its
         # initial state (exit 2) left only config.yaml and logs, which a new start replaces
         holds_run = any(os.path.isdir(p) and any(os.scandir(p)) for p in (self.snap_dir, self.ckpt_dir))
         if resume:
             if not os.path.exists(os.path.join(d, "config.yaml")):
                 raise ConfigError(f"--resume: '{d}' holds no run (no config.yaml); start it without --resume")
-            with open(os.path.join(d, "config.yaml")) as f:
-                old = yaml.safe_load(f)
+            cpath = os.path.join(d, "config.yaml")
+            try:
+                with open(cpath) as f:
+                    old = yaml.safe_load(f)
+            except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+                raise ConfigError(f"--resume: '{cpath}' (the run's record of its settings) cannot be read "
+                                  f"({str(e).splitlines()[0]}); restore it, or rerun with --overwrite to start again")
+            if not isinstance(old, dict):
+                raise ConfigError(f"--resume: '{cpath}' (the run's record of its settings) holds no settings; "
+                                  f"restore it, or rerun with --overwrite to start again")
             self._legacy = fill_legacy(old, self.cfg)
             if self._legacy:   # the run predates these keys: it continues as it started
                 self.config_yaml = dump_yaml(self.cfg)
@@ -159,9 +171,10 @@ class Simulation:
             if holds_run and not overwrite:
                 raise ConfigError(f"output directory '{d}' already holds a run; use --resume to continue it, "
                                   f"--overwrite to replace it, or --out to choose another directory")
-            for sub in ("snapshots", "checkpoints", "frames") if holds_run else ():
+            # the old run's outputs, and what render, movie and plot made of them
+            for sub in ("snapshots", "checkpoints", "frames", "plots") if holds_run else ():
                 shutil.rmtree(os.path.join(d, sub), ignore_errors=True)
-            for fn in ("diagnostics.csv", "log.txt", "config.yaml"):
+            for fn in ("diagnostics.csv", "log.txt", "config.yaml") + (("movie.mp4",) if holds_run else ()):
                 if os.path.exists(os.path.join(d, fn)):
                     os.remove(os.path.join(d, fn))
         try:
@@ -283,12 +296,26 @@ class Simulation:
         self._event_updates = 0  # re-evaluated neighbours of gas accreted between synchronisation points
 
     def _restore(self) -> None:
-        path = ckpt.latest_checkpoint(self.ckpt_dir)
         ckpt.remove_stale_tmp(self.ckpt_dir, self.snap_dir)
-        try:
-            gas, sinks, sc, old_yaml = ckpt.read_checkpoint(path)
-        except (OSError, KeyError, ValueError) as e:
-            raise ConfigError(f"--resume: checkpoint '{path}' cannot be read ({e}); rerun with --overwrite")
+        # the newest readable checkpoint (the previous one is kept for when the newest was
+        # damaged, e.g. by a disk that failed after its rename)
+        bad = []
+        for path in reversed(ckpt.all_checkpoints(self.ckpt_dir)):
+            try:
+                gas, sinks, sc, old_yaml = ckpt.read_checkpoint(path)
+                break
+            except (OSError, KeyError, ValueError) as e:
+                bad.append((path, e))
+        else:
+            if not bad:
+                raise ConfigError(f"--resume: '{self.ckpt_dir}' holds no checkpoint to continue from; "
+                                  f"rerun with --overwrite to start again")
+            path, e = bad[0]
+            raise ConfigError(f"--resume: checkpoint '{path}' cannot be read ({e})"
+                              + (" and neither can the older ones" if len(bad) > 1 else "")
+                              + "; rerun with --overwrite")
+        self._restore_notes = [f"checkpoint {os.path.relpath(p, self.outdir)} cannot be read ({e}); resumed from the "
+                               f"older {os.path.relpath(path, self.outdir)}" for p, e in bad]
         self.gas, self.sinks = gas, sinks
         if gas.n and not np.any(gas.curlv):
             # a checkpoint from before curl v was stored: recompute the inactive neighbours'
@@ -304,10 +331,51 @@ class Simulation:
         self._bound_updates0 = int(sc.get("updates_bound_from", 0)) if "updates_bound" in sc else self.updates
         self.box = np.array(sc["box"])
         self._restore_snapshot_schedule(sc, old_yaml)
+        self._set_aside_lost_snapshots()
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = sc["rng"]
         self.woken = 0
         self.resumed = True
+
+    def _set_aside_lost_snapshots(self) -> None:
+        """Snapshots numbered from the checkpoint's next index on were written after it, by
+        work that was then lost (a SIGKILL, a crash): the resumed run writes its own. They are
+        moved to ``snapshots/lost_work/`` rather than deleted, so that a resume with another
+        schedule or t_end cannot leave them in the series (times past t_end, or out of order)."""
+        import glob
+        lost = []
+        for p in glob.glob(os.path.join(glob.escape(self.snap_dir), "snapshot_*.hdf5")):
+            try:
+                k = int(os.path.basename(p)[9:-5])
+            except ValueError:
+                continue
+            if k > self.snap_index or (k == self.snap_index and not self._is_final_snapshot(p)):
+                lost.append(p)
+        if not lost:
+            return
+        dest = os.path.join(self.snap_dir, "lost_work")
+        try:
+            os.makedirs(dest, exist_ok=True)
+            for p in sorted(lost):
+                os.replace(p, os.path.join(dest, os.path.basename(p)))
+        except OSError as e:
+            raise ConfigError(f"--resume: could not move the snapshots written after the last checkpoint to "
+                              f"'{dest}' ({e.strerror or e}); move or remove {', '.join(sorted(lost))} and resume again")
+        self._restore_notes = getattr(self, "_restore_notes", []) + [
+            f"{len(lost)} snapshot(s) written after the checkpoint (work lost when the run stopped) moved to "
+            f"{os.path.relpath(dest, self.outdir)}/"]
+
+    def _is_final_snapshot(self, path: str) -> bool:
+        """Is ``path`` the snapshot written at the checkpoint's own time when the run stopped
+        (``_final_snapshot_if_needed``: it keeps the next index, which the resumed run
+        overwrites)?"""
+        import h5py
+        try:
+            with h5py.File(path, "r") as f:
+                t = float(f["Header"].attrs["Time"])
+        except (OSError, KeyError, ValueError, TypeError):
+            return False
+        return abs(t - self.t) <= 1e-12 * max(abs(self.t), 1.0)
 
     def _restore_snapshot_schedule(self, sc: dict, old_yaml) -> None:
         """The snapshot times after a resume. Snapshot k is at snap_t0 + (k - snap_k0) *
@@ -359,15 +427,29 @@ class Simulation:
                        periodic_box=self.box)
         return path
 
-    def write_checkpoint(self) -> str:
-        sc = dict(t=self.t, t_start=self.t_start, step=self.step, snap_index=self.snap_index,
-                  snap_t0=self.snap_t0, snap_k0=self.snap_k0, snap_dt=self._snap_dt, last_snap_t=self.last_snap_t,
-                  dt_last=self.dt_last, next_id=self.next_id, e0=self.e0, wall=self.wall(),
-                  updates=self.updates, updates_bound=self.updates_bound,
-                  updates_bound_from=self._bound_updates0, e_sinks=self.e_sinks, e_radiated=self.e_radiated,
-                  box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
+    def consistent_state(self):
+        """What a checkpoint holds, copied: ``(gas, sinks, scalars)``.  Taken at the start of
+        every step, so that a step that fails (a non-finite value, a negative density) is
+        checkpointed as the state it started from, which resumes bit for bit, rather than
+        as the broken state it left."""
+        return self.gas.copy(), self.sinks.copy(), self._ckpt_scalars()
+
+    def _ckpt_scalars(self) -> dict:
+        return dict(t=self.t, t_start=self.t_start, step=self.step, snap_index=self.snap_index,
+                    snap_t0=self.snap_t0, snap_k0=self.snap_k0, snap_dt=self._snap_dt, last_snap_t=self.last_snap_t,
+                    dt_last=self.dt_last, next_id=self.next_id, e0=self.e0, wall=self.wall(),
+                    updates=self.updates, updates_bound=self.updates_bound,
+                    updates_bound_from=self._bound_updates0, e_sinks=self.e_sinks, e_radiated=self.e_radiated,
+                    box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
+
+    def write_checkpoint(self, state=None) -> str:
+        """Checkpoint the current state, or ``state`` (from ``consistent_state``)."""
+        if state is None:
+            gas, sinks, sc = self.gas, self.sinks, self._ckpt_scalars()
+        else:
+            gas, sinks, sc = state
         self.diag.flush()
-        p = ckpt.write_checkpoint(self.ckpt_dir, self.step, self.gas, self.sinks, sc, self.config_yaml)
+        p = ckpt.write_checkpoint(self.ckpt_dir, int(sc["step"]), gas, sinks, sc, self.config_yaml)
         self._last_ckpt_wall = _time.perf_counter()
         return p
 
@@ -1016,6 +1098,8 @@ class Simulation:
             self.diag.write(self.diagnostics_row(0.0))
         else:
             self.log(f"resumed from step {self.step}, t = {self.t:.6g}")
+            for note in getattr(self, "_restore_notes", []):
+                self.log("note: " + note)
             if getattr(self, "_schedule_note", None):
                 self.log("note: " + self._schedule_note)
             for key in getattr(self, "_legacy", []):
@@ -1024,12 +1108,23 @@ class Simulation:
                 self.log(f"note: the run predates {key}; it continues with {key} = "
                          f"{self._get(self.cfg, key)!r}, as it started")
             self.compute_forces_if_needed()
+            try:
+                self.check_physical()
+            except Unphysical as e:
+                # (a checkpoint an older sphsim wrote of the state its run stopped on)
+                msg = (f"the checkpoint to resume from holds an unphysical state: {e}. Go on from the last good "
+                       f"snapshot with changed settings: sphsim run CONFIG --from {self._last_snapshot_hint(self.outdir)} "
+                       f"--out NEW_DIR --set KEY=VALUE")
+                self.log("error: " + msg, echo=False)
+                return RunResult(3, msg, self.step, self.t)
         prog = self._progress(t_end)
         code, msg = 0, ""
         try:
             while True:
                 if self.max_steps is not None and self.step >= self.max_steps:
-                    msg = f"stopped at --max-steps {self.max_steps} (t = {self.t:.6g})"
+                    msg = (f"stopped at --max-steps {self.max_steps} (t = {self.t:.6g})" if self.step == self.max_steps
+                           else f"the run is at step {self.step} (t = {self.t:.6g}), past --max-steps "
+                                f"{self.max_steps}: no step taken")
                     self._final_snapshot_if_needed()
                     break
                 if self.t >= t_end * (1 - 1e-12):
@@ -1039,6 +1134,8 @@ class Simulation:
                 if self._interrupted:
                     code, msg = 130, f"interrupted at step {self.step}, t = {self.t:.6g}; resume with --resume"
                     break
+                # the state this step starts from: what a failing step is checkpointed as
+                self._pre = self.consistent_state()
                 t_next = min(self.snapshot_time(self.snap_index), t_end)
                 dt = self.block_length(t_next) if self.individual else self.choose_dt()
                 if self.t + dt >= t_next - 1e-12 * max(abs(t_next), 1.0):
@@ -1046,12 +1143,19 @@ class Simulation:
                     land = True
                 else:
                     land = False
+                # the step and its bookkeeping (time, diagnostics row, snapshot and its index)
+                # are one unit: a second signal anywhere in it keeps the last checkpoint
                 self._in_step = True
-                if self.individual:
-                    self.do_block(dt)
-                else:
-                    self.do_step(dt)
-                self._in_step = False
+                t0, step0 = self.t, self.step
+                try:
+                    if self.individual:
+                        self.do_block(dt)
+                    else:
+                        self.do_step(dt)
+                except ValueError as e:
+                    # a kernel's own checks met a value the step made non-finite (e.g. the
+                    # tree build: "positions contains NaN or inf")
+                    raise Unphysical(f"step {step0 + 1} from t = {t0:.6g} failed: {e}") from e
                 if land:
                     self.t = t_next
                 self.check_physical_or_stop()
@@ -1060,6 +1164,8 @@ class Simulation:
                     self.write_snapshot(self.snap_index)
                     self.last_snap_t = self.t
                     self.snap_index += 1
+                self._in_step = False
+                self._pre = None
                 if _time.perf_counter() - self._last_ckpt_wall > ck_wall:
                     self.write_checkpoint()
                 if prog is not None:
@@ -1072,6 +1178,15 @@ class Simulation:
                 self._check_pace(t_end)
         except Unphysical as e:
             code, msg = 3, f"unphysical state: {e}"
+            if self._pre is not None:
+                # checkpoint the state the failed step started from, not the one it left
+                # (a resume from it repeats the step, bit for bit)
+                fail_state, self._pre = self._pre, None
+                self._in_step = False
+                msg = msg.rstrip(".") + (f". The checkpoint holds the state at the start of that step (step "
+                                         f"{int(fail_state[2]['step'])}, t = {fail_state[2]['t']:.6g})")
+            else:
+                fail_state = None
             last = self._last_snapshot_hint(self.outdir)
             if last:
                 msg = msg.rstrip(".") + (f". To go on with changed settings from the last snapshot: sphsim run CONFIG --from {last} "
@@ -1089,7 +1204,7 @@ class Simulation:
         finally:
             if prog is not None:
                 prog.stop()
-        path = self.write_checkpoint()
+        path = self.write_checkpoint(fail_state if code == 3 else None)
         self.log(msg + f"; checkpoint {os.path.relpath(path, self.outdir)}; wall {self.wall():.1f} s")
         upd = self.updates - self._bound_updates0
         if upd and self.updates_bound > 0:

@@ -389,7 +389,8 @@ def test_periodic_h_cap_reached_mid_run_stops_with_exit_3(tmp_path):
     """Sedov in the periodic unit cube, 250 particles with 100 neighbours: H starts below
     half the period (0.5), but the blast empties the centre and its H grows to the cap.
     The run finishes that step with H capped, then stops: exit 3, the documented message
-    (step, time, particle id, the fix) and a checkpoint of that step."""
+    (step, time, particle id, the fix) and a checkpoint of the state that step started from
+    (every exit 3 checkpoints that: a resume repeats the step, bit for bit)."""
     out = str(tmp_path / "run")
     r = run_cli("run", SEDOV, "--out", out, "--quiet", "--set", "initial_conditions.n_particles=250",
                 "--set", "physics.hydro.n_neighbours=100", "--set", "time.t_end=0.2", env=ENV)
@@ -398,8 +399,9 @@ def test_periodic_h_cap_reached_mid_run_stops_with_exit_3(tmp_path):
     rows = read_diag(out)
     assert int(rows[-1]["step"]) > 0 and 0 < float(rows[-1]["time"]) < 0.2
     ck = sorted(glob.glob(os.path.join(out, "checkpoints", "checkpoint_*.hdf5")))
-    # the checkpoint holds the step that hit the cap (its diagnostics row is not written)
-    assert ck[-1].endswith(f"{int(rows[-1]['step']) + 1:010d}.hdf5")
+    # the checkpoint holds the start of the step that hit the cap (whose row is not written)
+    assert ck[-1].endswith(f"{int(rows[-1]['step']):010d}.hdf5")
+    assert "start of that step" in r.stderr
     s = last_snapshot(out)
     assert np.all(np.isfinite(s.gas.h)) and np.all(s.gas.h <= 0.5)
 

@@ -47,8 +47,13 @@ def write_checkpoint(cdir: str, step: int, gas: ParticleState, sinks: SinkState,
     return path
 
 
+def all_checkpoints(cdir: str) -> list[str]:
+    """The checkpoints in ``cdir``, oldest first."""
+    return sorted(glob.glob(os.path.join(glob.escape(cdir), "checkpoint_*.hdf5")))
+
+
 def latest_checkpoint(cdir: str) -> str | None:
-    files = sorted(glob.glob(os.path.join(glob.escape(cdir), "checkpoint_*.hdf5")))
+    files = all_checkpoints(cdir)
     return files[-1] if files else None
 
 
