@@ -37,7 +37,7 @@ def bench_step(scene: str = "evrard", n: int = 10000, steps: int = 5, threads: O
 
     from sphsim.config import load_config
     from sphsim.simulation import Simulation
-    if threads:
+    if threads is not None:
         numba.set_num_threads(int(threads))
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     path = config or os.path.join(here, "configs", f"{scene}.yaml")
@@ -91,6 +91,12 @@ def step_cmd(scene: str = typer.Option("evrard", "--scene", help="evrard | proto
     if n < 1 or steps < 1:
         typer.echo("error: --n and --steps must be >= 1", err=True)
         raise typer.Exit(2)
+    if threads is not None:
+        import numba
+        if not 1 <= threads <= numba.config.NUMBA_NUM_THREADS:
+            typer.echo(f"error: --threads {threads}: give 1 to {numba.config.NUMBA_NUM_THREADS} (the threads Numba "
+                       f"started with; NUMBA_NUM_THREADS raises the limit)", err=True)
+            raise typer.Exit(2)
     try:
         r = bench_step(scene, n, steps, threads, config, set_)
     except ConfigError as e:

@@ -92,14 +92,17 @@ def config_cmd(config: str = typer.Argument(..., help="scenario YAML file"),
     typer.echo(dump_yaml(cfg), nl=False)
     if explain:
         typer.echo("\n# keys: default -- description")
-        for k, d, desc in describe_keys():
-            typer.echo(f"# {k}: {d!r} -- {desc}" if d is not None or "." in k else f"# {k} -- {desc}")
+        rows = describe_keys()
+        for i, (k, d, desc) in enumerate(rows):
+            section = i + 1 < len(rows) and rows[i + 1][0].startswith(k + ".")
+            shown = "null" if d is None else repr(d)   # (YAML's spelling)
+            typer.echo(f"# {k} -- {desc}" if section else f"# {k}: {shown} -- {desc}")
         from sphsim.scenarios.base import all_scenarios
         sc = all_scenarios().get(cfg["scenario"])
         if sc is not None:
             typer.echo(f"# keys of initial_conditions for scenario {cfg['scenario']}:")
             for k, d, desc in describe_keys(sc.params, "initial_conditions."):
-                typer.echo(f"# {k}: {d!r} -- {desc}")
+                typer.echo(f"# {k}: {'null' if d is None else repr(d)} -- {desc}")
 
 
 @app.command()

@@ -395,6 +395,18 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 def load_yaml(path: str) -> dict:
     if not os.path.exists(path):
         raise ConfigError(f"config file '{path}' does not exist: check the path (configs/ holds the built-in scenes)")
+    if os.path.isdir(path):
+        raise ConfigError(f"config file '{path}' is a directory: give a YAML config (e.g. configs/protostar.yaml"
+                          + (f", or this run's own {os.path.join(path, 'config.yaml')}" if os.path.isfile(
+                              os.path.join(path, "config.yaml")) else "") + ")")
+    try:
+        with open(path, "rb") as fb:
+            head = fb.read(8)
+    except OSError:
+        head = b""
+    if head.startswith(b"\x89HDF"):
+        raise ConfigError(f"config file '{path}' is an HDF5 file (a snapshot or checkpoint), not a YAML config: to "
+                          f"start from a snapshot use sphsim run CONFIG --from {path}")
     try:
         with open(path) as f:
             raw = yaml.load(f, Loader=_UniqueKeyLoader)
@@ -426,7 +438,8 @@ def resolve(raw: dict, overrides: dict | None = None, source: str = "config") ->
     preset = raw.get("preset")
     if preset is not None:
         if preset not in PRESETS:
-            raise ConfigError(f"key 'preset' in {source}: unknown preset '{preset}'; choose fast, balanced or accurate")
+            raise ConfigError(f"key 'preset' in {'--set' if 'preset' in set_keys else source}: unknown preset "
+                              f"'{preset}'; choose fast, balanced or accurate")
         raw = _deep_merge(PRESETS[preset], raw)
     try:
         cfg = Config.model_validate(raw)
@@ -435,7 +448,8 @@ def resolve(raw: dict, overrides: dict | None = None, source: str = "config") ->
     from sphsim.scenarios.base import all_scenarios
     scen = all_scenarios()
     if cfg.scenario not in scen and cfg.scenario != "file":
-        raise ConfigError(f"key 'scenario' in {source}: unknown scenario '{cfg.scenario}'."
+        raise ConfigError(f"key 'scenario' in {'--set' if 'scenario' in set_keys else source}: unknown scenario "
+                          f"'{cfg.scenario}'."
                           f"{_closest(cfg.scenario, list(scen))} Run `sphsim scenarios` for the list, or use `file`.")
     if cfg.scenario == "file":
         from sphsim.scenarios.file import Params as FileParams

@@ -307,6 +307,9 @@ def _message(err: str, pointdir: str, code: int) -> str:
     try:
         with open(os.path.join(pointdir, "log.txt")) as f:
             ll = [ln.strip() for ln in f if ln.strip()]
+        # the outcome line ("reached t_end = ... after N steps; checkpoint ..."), not the
+        # particle-update tally printed after it
+        ll = [ln for ln in ll if not ln.startswith("particle updates")] or ll
         return ll[-1][:1000] if ll else ""
     except OSError:
         return lines[-1][:1000] if lines else ""
@@ -647,6 +650,9 @@ def sweep_cmd(
         keys, points, outdir = plan(config, grid, zip_, set_, out)
     except ConfigError as e:
         fail(str(e))
+    if any(os.path.exists(os.path.join(outdir, f)) for f in ("diagnostics.csv", "checkpoints", "snapshots")):
+        fail(f"sweep directory '{outdir}' holds a run (diagnostics.csv, snapshots/, checkpoints/), not a sweep; "
+             f"choose another --out")
     try:
         os.makedirs(outdir, exist_ok=True)
         lock_dir(outdir)
@@ -776,7 +782,15 @@ def _execute(todo, points, keys, summary, config_abs, sets, workers, threads, sc
                     TextColumn("{task.description}"), console=console, disable=not show)
     try:
         if scheduler:
-            client = Client(scheduler, timeout="30s")
+            try:
+                client = Client(scheduler, timeout="30s")
+            except (OSError, ValueError, TimeoutError) as e:
+                # (an unknown scheme is a ValueError; a scheduler that does not answer an
+                # OSError, which must not read as a disk error)
+                from sphsim.config import ConfigError
+                raise ConfigError(f"--scheduler {scheduler}: cannot connect ({str(e).splitlines()[0] if str(e) else type(e).__name__}); "
+                                  f"give the address of a running Dask scheduler, e.g. tcp://host:8786, or leave "
+                                  f"--scheduler out for a local cluster. No point was run") from e
             echo(f"{len(todo)} points on scheduler {scheduler} ({threads} thread(s) per run)")
         else:
             n = workers or max(1, (os.cpu_count() or 1) // threads)
@@ -796,7 +810,8 @@ def _execute(todo, points, keys, summary, config_abs, sets, workers, threads, sc
                 if old_int is not None:
                     signal.signal(signal.SIGINT, old_int)
             client = Client(cluster)
-            echo(f"{len(todo)} points on a LocalCluster of {n} workers ({threads} thread(s) per run)")
+            echo(f"{len(todo)} point{'s' if len(todo) != 1 else ''} on a LocalCluster of {n} worker{'s' if n != 1 else ''} "
+                 f"({threads} thread(s) per run)")
         futs = {}
         for p in todo:
             if p.action != "fresh":

@@ -137,3 +137,25 @@ def test_timestep_plot_of_block_steps(tmp_path):
     assert r.exit_code == 0, r.output
     two = (tmp_path / "plots" / "timestep.png").stat().st_size
     assert two > 1.5 * one
+
+
+def test_energy_budget_curve_and_no_sink_plot_without_sinks(tmp_path):
+    """With e_sinks and e_radiated columns the energy plot adds the closed budget, whose
+    error is |e_tot + e_sinks + e_radiated - E0| / |E0|; a run that never had a sink gets no
+    sinks.png (its 'number of sinks' axis was all zeros with fractional ticks)."""
+    write_diag(tmp_path / "diagnostics.csv", sinks=False)
+    lines = open(tmp_path / "diagnostics.csv").read().splitlines()
+    n = len(lines) - 1
+    es = -0.3 * np.linspace(0, 1, n)
+    er = 0.2 * np.linspace(0, 1, n)
+    with open(tmp_path / "diagnostics.csv", "w") as f:
+        f.write(lines[0] + ",e_sinks,e_radiated\n")
+        for i, ln in enumerate(lines[1:]):
+            f.write(ln + f",{float(es[i])!r},{float(er[i])!r}\n")
+    d = read_diagnostics(str(tmp_path / "diagnostics.csv"))
+    err = conservation_errors(d)
+    E0 = d["e_tot"][0]
+    np.testing.assert_allclose(err["budget"], np.abs(d["e_tot"] + es + er - E0) / abs(E0), rtol=1e-12)
+    r = runner.invoke(app, ["plot", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "plots" / "energy.png").exists() and not (tmp_path / "plots" / "sinks.png").exists()

@@ -188,6 +188,9 @@ def particle_values(snap, quantity: str, mu_override: Optional[float] = None) ->
     if quantity in ("density", "column_density"):
         return g.rho
     if quantity == "pressure":
+        if g.n and not np.any(g.P > 0):
+            raise ValueError("--quantity pressure: every pressure in this snapshot is 0 (a run without hydro, "
+                             "or a cold gas); render density or speed instead")
         return g.P
     if quantity == "speed":
         return np.sqrt(np.sum(g.vel ** 2, axis=1))
@@ -873,6 +876,18 @@ def render(path: str, out_dir: Optional[str] = None, opts: Optional[RenderOption
                 note(f"the frames in {out} were rendered with {why}: rendering all {len(nums)} again")
             todo = None
     plan = plan_render(path, out, opts, only=todo, limits=limits, note=note)
+    state_path = os.path.join(plan.out_dir, STATE_FILE)
+    if not os.path.isdir(path) and os.path.exists(state_path):
+        # a single snapshot's frame has options and limits of its own: written among a run's
+        # frames it no longer matches their render.json, which must not keep vouching for the
+        # set (sphsim movie would encode the odd frame)
+        try:
+            os.remove(state_path)
+        except OSError:
+            pass
+        if note is not None:
+            note(f"{plan.out_dir} held a run's frame set: with this frame rendered on its own, the next "
+                 f"sphsim movie renders the set again")
     render_frames(plan, todo, jobs=opts.jobs, progress=progress)
     if os.path.isdir(path) and (todo is None or todo):
         # (a single snapshot's frame has limits of its own: it leaves no state behind)

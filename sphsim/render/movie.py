@@ -64,6 +64,11 @@ def make_movie(path: str, out: Optional[str] = None, fps: float = 12.0, opts: Op
     colour limits, so the movie has one colour scale."""
     opts = opts or RenderOptions()
     check_fps(fps)
+    if os.path.isfile(path):
+        # (one snapshot made a one-frame movie, written into snapshots/)
+        run = os.path.dirname(os.path.dirname(os.path.abspath(path)))
+        raise ValueError(f"'{path}' is a file: sphsim movie takes a run directory (its snapshots/ make the "
+                         f"frames), e.g. sphsim movie {run}; for one frame use sphsim render {path}")
     if out is None:
         base = path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
         out = os.path.join(base, "movie.mp4")

@@ -163,7 +163,7 @@ def plot_diagnostics(csv_path: str, out_dir: str, units=None) -> list[str]:
         a1.set_xlabel(tlab)
         pngs.append(_save(plt, fig, os.path.join(out_dir, "momentum.png")))
     pngs.append(_plot_timesteps(d, t, tlab, units, out_dir))
-    if "n_sink" in d:
+    if "n_sink" in d and (np.any(d["n_sink"] > 0) or ("m_sink" in d and np.any(d["m_sink"] > 0))):
         from matplotlib.ticker import MaxNLocator
         has_m = "m_sink" in d
         plt, fig, axs = _fig(2 if has_m else 1)
@@ -189,7 +189,8 @@ def _plot_timesteps(d, t, tlab, units, out_dir):
               and np.any(np.asarray(d["n_substeps"]) > 1))
     if not blocks:   # global steps: one step for all particles
         plt, fig, (a0,) = _fig(1)
-        (a0.semilogy if np.all(dt > 0) else a0.plot)(t, dt)
+        k = dt > 0   # (row 0, the initial state, has dt = 0)
+        (a0.semilogy if np.any(k) else a0.plot)(t[k] if np.any(k) else t, dt[k] if np.any(k) else dt)
         a0.set_ylabel(_ulab("dt", units, "time"))
         a0.set_xlabel(tlab)
         return _save(plt, fig, os.path.join(out_dir, "timestep.png"))
