@@ -138,6 +138,10 @@ class SinksCfg(_M):
     gravity_softening: Literal["newtonian", "accretion_radius"] = Field(
         "newtonian", description="newtonian: sinks' gravity is Newtonian outside racc (softening racc / 2.8); "
         "accretion_radius: softening racc, Newtonian only beyond 2.8 racc (sphsim before 2026-12-15; older runs resume with it)")
+    substep_forces: bool = Field(False, description="individual steps: after accretion between synchronisation "
+                                 "points, bring the forces of the active neighbours and the sinks up to date before "
+                                 "their kicks (global steps always do); closes accretion-dominated energy budgets "
+                                 "(docs/sinks.md), ~20% more wall in configs/protostar.yaml")
 
 
 class ExternalPotentialCfg(_M):
@@ -561,7 +565,8 @@ def physics_hash(cfg: dict) -> str:
 
 # keys added after runs were made with an earlier sphsim, with the value that reproduces
 # the behaviour of those runs: a resumed old run continues with the physics it started with
-LEGACY_VALUES = {"integrator.predict": False, "physics.sinks.gravity_softening": "accretion_radius"}
+LEGACY_VALUES = {"integrator.predict": False, "physics.sinks.gravity_softening": "accretion_radius",
+                 "physics.sinks.substep_forces": False}
 
 
 def fill_legacy(old: dict, new: dict) -> list[str]:

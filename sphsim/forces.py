@@ -113,6 +113,18 @@ class ForceCalculator:
         rho = np.maximum(gas.rho, 1e-300)
         return eos.thermal_energy_u(rho, gas.u, self.eos_id, e["K"], e["gamma"], e["cs"], e["rho_crit"])
 
+    def thermal_specific_at(self, rho, u) -> np.ndarray:
+        """``thermal_specific`` for given densities and energies (not a whole state)."""
+        if not self.hydro:
+            return np.zeros(np.shape(rho))
+        if self.ecfg["type"] == "adiabatic":
+            return np.asarray(u, dtype=np.float64)
+        from sphsim.physics import eos
+        e = self.ecfg
+        return eos.thermal_energy_u(np.maximum(np.asarray(rho, dtype=np.float64), 1e-300),
+                                    np.asarray(u, dtype=np.float64), self.eos_id, e["K"], e["gamma"], e["cs"],
+                                    e["rho_crit"])
+
     def support_thermal_specific(self, gas: ParticleState) -> np.ndarray:
         """Thermal energy per unit mass that supports gas against collapse (sink creation
         checks): u for adiabatic gas, (3/2) P / rho otherwise (monatomic gas at the local
@@ -217,6 +229,8 @@ class ForceCalculator:
             self.candidates = ((np.arange(gas.n, dtype=np.int64) if act is None else np.flatnonzero(act)),
                                cand[0][0], cand[0][1]) if cand else None
             gas.h, gas.rho, gas.omega = h, rho, omega
+            if act is None:
+                self.last_nneigh = nn   # (particles within H, itself included; the start's checks)
             if capped and self.capped is None:
                 self.capped = (int(gas.ids[capped[0][0]]), float(capped[0][1]))
             T.tree_set_hmax(tree, gas.h)

@@ -28,9 +28,14 @@ from sphsim.io import checkpoint as ckpt
 from sphsim.io.diagnostics import DiagnosticsWriter, conserved
 from sphsim.io.snapshot import SnapshotError, write_snapshot
 from sphsim.physics.parallel import SMALL_SUBSTEP, one_thread
-from sphsim.physics.sinks import near_removed
+from sphsim.physics.sinks import near_removed, removed_density
 from sphsim.state import ParticleState, SinkState
 from sphsim.units import make_units
+
+
+class _BlockAbort(Exception):
+    """A signal arrived inside a long block of individual time steps: the block is dropped
+    and the state it started from is checkpointed."""
 
 
 class Unphysical(Exception):
@@ -293,6 +298,7 @@ class Simulation:
         # events, and the heat a barotropic or isothermal gas radiates away
         self.e_sinks = 0.0
         self.e_radiated = 0.0
+        self.e_scale = None   # |E_kin| + |E_pot| + |E_therm| at step 0 (the energy runaway guard)
         self._event_updates = 0  # re-evaluated neighbours of gas accreted between synchronisation points
 
     def _restore(self) -> None:
@@ -328,6 +334,7 @@ class Simulation:
         self.updates_bound = float(sc.get("updates_bound", 0.0))
         self.e_sinks = float(sc.get("e_sinks", 0.0))
         self.e_radiated = float(sc.get("e_radiated", 0.0))
+        self.e_scale = sc.get("e_scale")
         self._bound_updates0 = int(sc.get("updates_bound_from", 0)) if "updates_bound" in sc else self.updates
         self.box = np.array(sc["box"])
         self._restore_snapshot_schedule(sc, old_yaml)
@@ -440,7 +447,7 @@ class Simulation:
                     dt_last=self.dt_last, next_id=self.next_id, e0=self.e0, wall=self.wall(),
                     updates=self.updates, updates_bound=self.updates_bound,
                     updates_bound_from=self._bound_updates0, e_sinks=self.e_sinks, e_radiated=self.e_radiated,
-                    box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
+                    e_scale=self.e_scale, box=self.box.tolist(), rng=_rng_state(self.rng), physics_hash=self.phash)
 
     def write_checkpoint(self, state=None) -> str:
         """Checkpoint the current state, or ``state`` (from ``consistent_state``)."""
@@ -462,9 +469,12 @@ class Simulation:
         c = conserved(self.gas, self.sinks, eth, epot)
         if self.e0 is None:
             self.e0 = c["e_tot"]
+        if self.e_scale is None:   # (at step 0, or the first row after resuming an older checkpoint)
+            self.e_scale = abs(c["e_kin"]) + abs(c["e_pot"]) + abs(c["e_therm"])
         err = abs(c["e_tot"] - self.e0) / abs(self.e0) if self.e0 != 0 else abs(c["e_tot"])
         closed = c["e_tot"] + self.e_sinks + self.e_radiated
         err_b = abs(closed - self.e0) / abs(self.e0) if self.e0 != 0 else abs(closed)
+        self._budget_drift = abs(closed - self.e0)
         row = dict(step=self.step, time=self.t, dt=dt, n_gas=self.gas.n, n_sink=self.sinks.n, wall_s=self.wall(),
                    energy_error=err, n_active=self.gas.n if self._block_info is None else self._block_info[0],
                    n_substeps=1 if self._block_info is None else self._block_info[1],
@@ -516,7 +526,7 @@ class Simulation:
     def choose_dt(self) -> float:
         ic = self.cfg["integrator"]
         soft = self.forces.softening(self.gas) if self.forces.gravity else np.full(self.gas.n, 1.0)
-        dts = integrate.particle_timesteps(self.gas, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
+        dts = self._particle_timesteps(self.gas, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
                                                self.forces.gravity)
         dt = float(dts.min()) if self.gas.n else np.inf
         self._dts_last = dts
@@ -563,6 +573,25 @@ class Simulation:
                      f"second) reaching time.t_end = {t_end:g}{u} takes {hours} hours; the smallest step "
                      f"({self.dt_last:.3g}{u}) is set by {what}. {fix}.")
 
+    def _particle_timesteps(self, g, courant, eta, soft, use_hydro, adiabatic, use_grav, index=None):
+        """``integrate.particle_timesteps``, and near an unsoftened point-mass external
+        potential the acceleration criterion with the distance r to it as the length,
+        dt <= sqrt(eta_accel r / |a|) (= sqrt(eta_accel r^3 / G M) there: ~28 steps per
+        circular orbit at eta_accel = 0.05): its pull has no softening length, and with the
+        particle's own (gas softening or H / 2) a radial plunge leapt across the singularity
+        and gained orders of magnitude in energy (the 2026-12-15 extremes audit: e_tot -2.1
+        -> +8.2e4, exit 0). A particle driven onto the centre then stops the run at
+        integrator.dt_min (exit 3) instead."""
+        dts = integrate.particle_timesteps(g, courant, eta, soft, use_hydro, adiabatic, use_grav, index=index)
+        if self.forces.ext is not None and self.forces.ext["type"] == "point_mass" and g.n:
+            sel = slice(None) if index is None else np.asarray(index, dtype=np.int64)
+            r = np.sqrt(np.sum(g.pos[sel] ** 2, axis=1))
+            a = np.sqrt(np.sum(g.acc[sel] ** 2, axis=1))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                cap = np.where(a > 0.0, np.sqrt(float(eta) * r / np.where(a > 0.0, a, 1.0)), np.inf)
+            dts = np.minimum(dts, cap)
+        return dts
+
     def step_limiter(self) -> tuple[str, str]:
         """What sets the smallest time step now, and the usual fix: ``(description, fix)``.
         The description names the particle (gas or sink), the criterion and its inputs."""
@@ -571,7 +600,7 @@ class Simulation:
         best = (np.inf, "nothing", "")
         if g.n:
             soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-            dts = integrate.particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
+            dts = self._particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
                                                self.forces.gravity)
             i = int(np.argmin(dts))
             a = float(np.sqrt(np.sum(g.acc[i] ** 2)))
@@ -697,7 +726,7 @@ class Simulation:
         tau = block_dt / nt
         hyd_u = self.adiabatic and self.hydro
         soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-        dts = integrate.particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
+        dts = self._particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro, self.adiabatic,
                                                self.forces.gravity)
         rung = integrate.rungs_for(dts, block_dt, R, int(ic["min_rung"]))
         rung = self._limit(rung, np.arange(g.n))
@@ -719,7 +748,15 @@ class Simulation:
             self.e_radiated += float(np.sum(self.forces.heating(g, slice(None)) * (0.5 * dt_i)))
         tick, nsub, upd = 0, 0, 0
         self._event_updates = 0
+        w_block = _time.perf_counter()
         while tick < nt:
+            if self._interrupted and tick > 0:
+                # a signal inside the block: finish it when that is near, else drop it (the
+                # state at its start is checkpointed); blocks can run for minutes, longer
+                # than a batch system's grace before SIGKILL
+                left = (_time.perf_counter() - w_block) * (nt - tick) / tick
+                if left > self.BLOCK_FINISH_S:
+                    raise _BlockAbort(f"tick {tick}/{nt}, about {left:.0f} s from the block's end")
             tend = tbeg + length
             nxt = int(min(int(tend.min()), tick + sink_len))
             dt_sub = (nxt - tick) * tau
@@ -777,7 +814,7 @@ class Simulation:
                             rung, length, tbeg, active = rung[keep], length[keep], tbeg[keep], active[keep]
                     idx = np.flatnonzero(active)
                     soft = self.forces.softening(g) if self.forces.gravity else np.full(g.n, 1.0)
-                    dts_a = integrate.particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro,
+                    dts_a = self._particle_timesteps(g, self.courant, ic["eta_accel"], soft, self.hydro,
                                                          self.adiabatic, self.forces.gravity, index=idx)
                     rnew = integrate.rungs_for(dts_a, block_dt, R, int(ic["min_rung"]))
                     # a longer step must start on a multiple of its own length
@@ -937,46 +974,61 @@ class Simulation:
         return keep if changed else None
 
     def _after_substep_event(self, g, gp, gas, keep, active, sinks0, sinks, tbeg, nxt, tau) -> None:
-        """Forces after a sink event between synchronisation points: the active survivors
-        are about to take their opening half kicks, and the sinks their next kick, with
-        forces computed before the event.  Global steps evaluate every force again after an
-        event; here (i) the gravity of every active survivor and of the sinks is corrected
-        for the gas removed and the sinks changed (``ForceCalculator.sink_event_gravity``,
-        direct sums), and (ii) the active survivors that had a removed particle in their SPH
-        sums (``sinks.near_removed``) get density, hydro and gravity evaluated again.
-        With the forces left stale (the pressure and pull of the accreted gas acting on its
-        neighbours for the rest of their half step), the cold collapse of
-        tests/test_energy_budget.py (N = 600) closed its energy budget to 4.0%, with them
-        up to date to 1.2% (global steps 1.3%), for 19% more particle updates;
-        configs/protostar.yaml's budget is 2.1% either way (global steps 1.9%), for 0.8%
-        more updates.  The re-evaluations count as particle updates.  ``g``: the gas before the event,
-        ``gp``: it with the velocities and energies predicted to now, ``gas``: the
-        survivors (``keep``: their indices into ``g``)."""
+        """What follows a sink event between synchronisation points (individual steps).
+
+        Always, for the energy budget: the survivors whose density sums held removed gas
+        lose its share, at fixed H (``sinks.removed_density``), and with it thermal energy
+        (barotropic w(rho), or nothing for adiabatic u); that goes to ``e_sinks``, as the
+        full evaluation after a synchronised event measures it (``_apply_sinks``).
+
+        With ``physics.sinks.substep_forces: true`` the forces are also brought up to date
+        before the active survivors' opening kicks and the sinks' next kick, as global steps
+        do by evaluating every force after an event: (i) the gravity of every active
+        survivor and of the sinks is corrected by direct sums for the gas removed and the
+        sinks changed (``ForceCalculator.sink_event_gravity``), and (ii) the active
+        survivors that had removed gas in their SPH sums (``sinks.near_removed``) get
+        density, hydro and gravity evaluated again (counted as particle updates). Without
+        it the pressure and pull of the just-accreted gas act on its neighbours for the rest
+        of their half step. Measured (docs/sinks.md): the cold collapse of
+        tests/test_energy_budget.py (N = 600) closes its budget to 3.7% without, 1.7% with
+        (global steps 1.3%), for 19% more updates; configs/protostar.yaml to 2.0% without,
+        1.6% with (global steps 1.9%), for 3.5% more updates and ~20% more wall time, hence
+        off by default.  ``g``: the gas before the event, ``gp``: it with the velocities and
+        energies predicted to now, ``gas``: the survivors (``keep``: their indices into
+        ``g``)."""
         n_old = g.n
         gone = np.ones(n_old, dtype=np.bool_)
         gone[keep] = False
         rem = np.flatnonzero(gone)
         F = self.forces
-        eps_old = F.softening(g) if F.gravity else np.zeros(n_old)
-        act_new = np.flatnonzero(active[keep])
-        F.sink_event_gravity(gas, act_new, (g.pos[rem], g.mass[rem], eps_old[rem]), sinks0, sinks)
-        if not (self.hydro and rem.size and act_new.size):
+        update = bool(self.cfg["physics"]["sinks"].get("substep_forces", False))
+        sel = np.zeros(0, dtype=np.int64)
+        if update:
+            eps_old = F.softening(g) if F.gravity else np.zeros(n_old)
+            act_new = np.flatnonzero(active[keep])
+            F.sink_event_gravity(gas, act_new, (g.pos[rem], g.mass[rem], eps_old[rem]), sinks0, sinks)
+            if self.hydro and rem.size and act_new.size:
+                near = near_removed(gas.pos[act_new], gas.h[act_new], g.pos[rem], g.h[rem], self.box)
+                sel = act_new[near]
+        if not (self.hydro and rem.size and gas.n):
             return
-        near = near_removed(gas.pos[act_new], gas.h[act_new], g.pos[rem], g.h[rem], self.box)
-        if not near.any():
-            return
-        sel = act_new[near]
-        m = np.zeros(gas.n, dtype=np.bool_)
-        m[sel] = True
-        self._event_updates += int(sel.size)
-        w0 = F.thermal_specific(gas)[sel]
-        self.compute_forces(vel=np.ascontiguousarray(gp.vel[keep]), u=np.ascontiguousarray(gp.u[keep]), active=m,
-                            since=(nxt - tbeg[keep]) * tau if self.cfg["integrator"]["predict"] else None,
-                            refit=True)
-        # their density sums lost the removed particles, and with them their thermal energy
-        # changed: part of what the event took out (as the full evaluation after a
-        # synchronised event measures it, ``_apply_sinks``)
-        self.e_sinks += float(np.sum(gas.mass[sel] * (w0 - F.thermal_specific(gas)[sel])))
+        # the thermal energy the survivors lose with the removed gas's share of their density
+        drho = removed_density(gas.pos, gas.h, g.pos[rem], g.mass[rem], self.box, self.ndim, F.kid)
+        aff = np.flatnonzero(drho > 0.0)
+        w0 = F.thermal_specific(gas)
+        if sel.size:
+            m = np.zeros(gas.n, dtype=np.bool_)
+            m[sel] = True
+            self._event_updates += int(sel.size)
+            self.compute_forces(vel=np.ascontiguousarray(gp.vel[keep]), u=np.ascontiguousarray(gp.u[keep]),
+                                active=m, since=(nxt - tbeg[keep]) * tau if self.cfg["integrator"]["predict"]
+                                else None, refit=True)
+            # the re-evaluated ones: their actual new density and thermal energy
+            self.e_sinks += float(np.sum(gas.mass[sel] * (w0[sel] - F.thermal_specific(gas)[sel])))
+            aff = aff[~m[aff]]
+        if aff.size:
+            w1 = F.thermal_specific_at(np.maximum(gas.rho[aff] - drho[aff], 1e-300), gas.u[aff])
+            self.e_sinks += float(np.sum(gas.mass[aff] * (w0[aff] - w1)))
 
     def _neighbour_lists(self, query):
         """Gather lists (r < H_i) of particles ``query`` from the current tree, or None when
@@ -1086,6 +1138,7 @@ class Simulation:
             try:
                 self.compute_forces()
                 self.check_physical_or_stop()
+                self._check_fixed_h()
             except (Unphysical, ValueError) as e:
                 # nothing simulated yet: the input is at fault (exit 2, no checkpoint); the
                 # physics modules raise ValueError naming the key for settings they cannot use
@@ -1119,6 +1172,7 @@ class Simulation:
                 return RunResult(3, msg, self.step, self.t)
         prog = self._progress(t_end)
         code, msg = 0, ""
+        fail_state = None
         try:
             while True:
                 if self.max_steps is not None and self.step >= self.max_steps:
@@ -1160,6 +1214,7 @@ class Simulation:
                     self.t = t_next
                 self.check_physical_or_stop()
                 self.diag.write(self.diagnostics_row(dt))
+                self._check_energy_runaway()
                 if land and abs(self.t - self.snapshot_time(self.snap_index)) <= 1e-12 * max(abs(self.t), 1.0):
                     self.write_snapshot(self.snap_index)
                     self.last_snap_t = self.t
@@ -1191,6 +1246,12 @@ class Simulation:
             if last:
                 msg = msg.rstrip(".") + (f". To go on with changed settings from the last snapshot: sphsim run CONFIG --from {last} "
                         f"--out NEW_DIR --set KEY=VALUE")
+        except _BlockAbort as e:
+            code, fail_state = 130, self._pre
+            self._pre, self._in_step = None, False
+            msg = (f"interrupted inside block {int(fail_state[2]['step']) + 1} ({e}): the block was dropped and the "
+                   f"state at its start (step {int(fail_state[2]['step'])}, t = {fail_state[2]['t']:.6g}) "
+                   f"checkpointed; resume with --resume")
         except KeyboardInterrupt:
             code, msg = 130, f"interrupted at step {self.step}, t = {self.t:.6g}; resume with --resume"
             if self._in_step:
@@ -1204,7 +1265,7 @@ class Simulation:
         finally:
             if prog is not None:
                 prog.stop()
-        path = self.write_checkpoint(fail_state if code == 3 else None)
+        path = self.write_checkpoint(fail_state if code == 3 or (code == 130 and fail_state is not None) else None)
         self.log(msg + f"; checkpoint {os.path.relpath(path, self.outdir)}; wall {self.wall():.1f} s")
         upd = self.updates - self._bound_updates0
         if upd and self.updates_bound > 0:
@@ -1214,6 +1275,41 @@ class Simulation:
             self.log(f"particle updates{since} {upd:,}; criterion bound {bs} (every particle "
                      f"at exactly its own step: {upd / b:.2f}x fewer)")
         return RunResult(code, msg, self.step, self.t)
+
+    def _check_fixed_h(self) -> None:
+        """With ``smoothing: fixed``, an ``h_fixed`` holding no neighbour for most particles
+        makes every density the particle's own (the audit's h_fixed = 1e-9: rho ~ 1e25 and a
+        crawl at dt ~ 1e-9 with advice about sinks): bad input, named."""
+        hc = self.cfg["physics"]["hydro"]
+        nn = getattr(self.forces, "last_nneigh", None)
+        if not self.hydro or hc["smoothing"] != "fixed" or nn is None or self.gas.n < 2:
+            return
+        med = float(np.median(nn))
+        if med < 2.0:
+            raise ValueError(f"physics.hydro.h_fixed = {self.gas.h[0]:.3g} holds no other particle for most particles "
+                             f"(median count {med:g}, itself included): use an h_fixed of a few times the "
+                             f"interparticle spacing, or smoothing: adaptive" if hc["h_fixed"] is not None else
+                             f"smoothing: fixed keeps the initial conditions' H, which holds no other particle for "
+                             f"most particles (median count {med:g}): set physics.hydro.h_fixed or use "
+                             f"smoothing: adaptive")
+
+    ENERGY_RUNAWAY = 100.0
+    BLOCK_FINISH_S = 5.0   # a signal inside a block waits for its end only if it is this near
+
+    def _check_energy_runaway(self) -> None:
+        """Stop (exit 3) when the energy budget (e_tot + e_sinks + e_radiated) has moved by more
+        than ENERGY_RUNAWAY = 100 times the initial energy content |E_kin| + |E_pot| + |E_therm|:
+        no integration error of a working run comes near that (the shipped scenes stay below
+        1x, docs/sinks.md), and a run that gains orders of magnitude of energy (a particle
+        kicked across a singular potential) is no longer physics, whatever else looks finite."""
+        scale = self.e_scale or 0.0
+        drift = getattr(self, "_budget_drift", 0.0)
+        if scale > 0.0 and drift > self.ENERGY_RUNAWAY * scale:
+            raise Unphysical(f"the total energy (with what sinks took out and the gas radiated) moved by "
+                             f"{drift:.3g}, {drift / scale:.3g} times the initial energy content {scale:.3g}, by "
+                             f"step {self.step}, t = {self.t:.6g}: the integration ran away (a particle kicked "
+                             f"across an unsoftened potential, or steps far too long). Try a smaller "
+                             f"integrator.eta_accel or integrator.courant, or a softer potential")
 
     def check_physical_or_stop(self) -> None:
         self.check_physical()
@@ -1246,6 +1342,34 @@ class Simulation:
                 self.log(f"warning: {k} of {self.gas.n} gas particles already exceed physics.sinks.density_threshold "
                          f"= {thr:g} at the start (max density {self.gas.rho.max():.4g}); sinks may form at once "
                          f"wherever the other checks pass: raise the threshold above the initial densities")
+        if self.hydro and self.gas.n > 1:
+            # SPH cannot part particles at r = 0 (their pair force vanishes there): a pair stays
+            # glued, and many at one point make a density without bound (the run then stops at
+            # integrator.dt_min, whose advice is about sinks and softening)
+            g = self.gas
+            order = np.lexsort(g.pos.T[::-1])
+            sp = g.pos[order]
+            same = np.all(sp[1:] == sp[:-1], axis=1)
+            if np.any(same):
+                k = int(np.argmax(same))
+                i, j = int(order[k]), int(order[k + 1])
+                self.log(f"warning: {int(same.sum())} gas particle(s) sit exactly on another one (e.g. ids "
+                         f"{int(g.ids[i])} and {int(g.ids[j])} at ({', '.join(f'{x:.6g}' for x in g.pos[i])})): SPH "
+                         f"cannot separate particles at zero distance (they move as one); displace them in the "
+                         f"initial conditions")
+        if self.gas.n > 1:
+            # float64 keeps ~16 digits of a coordinate: far from the origin, the separations
+            # between neighbours lose theirs (the audit's positions + 1e15: 1.8% of the energy
+            # in 8 steps)
+            far = float(np.max(np.abs(self.gas.pos)))
+            ext = float(np.max(np.ptp(self.gas.pos, axis=0)))
+            scale = float(np.min(self.gas.h[self.gas.h > 0])) if self.hydro and np.any(self.gas.h > 0) else \
+                ext / max(self.gas.n, 1) ** (1.0 / self.ndim)
+            if scale > 0 and far / scale > 1e10:
+                self.log(f"warning: the particles lie up to {far:.3g} from the origin, {far / scale:.2g} times their "
+                         f"{'smallest smoothing length' if self.hydro else 'mean spacing'} ({scale:.3g}): float64 keeps "
+                         f"about {max(0.0, 15.9 - math.log10(far / scale)):.0f} digits of the separations between "
+                         f"neighbours; move the initial conditions to the origin")
         nn = float(self.cfg["physics"]["hydro"]["n_neighbours"])
         if self.hydro and 0 < self.gas.n < nn and self.cfg["physics"]["hydro"]["smoothing"] == "adaptive":
             self.log(f"warning: {self.gas.n} gas particles are fewer than physics.hydro.n_neighbours = {nn:g}: every "

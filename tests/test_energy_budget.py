@@ -91,40 +91,67 @@ initial_conditions: {{n_particles: {n}, seed: 3, internal_energy: 0.015, placeme
 physics:
   gravity: {{softening: 0.01}}
   eos: {{type: isothermal, cs: 0.1}}
-  sinks: {{enabled: true, density_threshold: 20.0, accretion_radius: 0.1}}
+  sinks: {{enabled: true, density_threshold: 20.0, accretion_radius: 0.1, substep_forces: {sf}}}
 integrator: {{timesteps: {ts}}}
 time: {{t_end: 1.6}}
 output: {{snapshot_dt: 0.2}}
 """
 
 
-def _cold_run(tmp_path, n, ts, env=None):
+def _cold_run(tmp_path, n, ts, substep_forces=False):
     from sphsim.config import load_config
     from sphsim.simulation import Simulation
-    p = tmp_path / f"cold_{ts}.yaml"
-    p.write_text(COLD.format(n=n, ts=ts))
-    out = str(tmp_path / f"cold_{ts}")
+    p = tmp_path / f"cold_{ts}_{substep_forces}.yaml"
+    p.write_text(COLD.format(n=n, ts=ts, sf=str(substep_forces).lower()))
+    out = str(tmp_path / f"cold_{ts}_{substep_forces}")
     sim = Simulation(load_config(str(p)), out, log_stdout=False)
     assert sim.run().exit_code == 0
     return sim, np.genfromtxt(os.path.join(out, "diagnostics.csv"), delimiter=",", names=True)
 
 
-@pytest.mark.parametrize("ts", ["global", "individual"])
-def test_cold_collapse_onto_a_sink_closes_its_energy_budget(tmp_path, ts):
+@pytest.mark.parametrize("ts,substep_forces,limit", [("global", False, 0.02), ("individual", False, 0.05),
+                                                     ("individual", True, 0.025)])
+def test_cold_collapse_onto_a_sink_closes_its_energy_budget(tmp_path, ts, substep_forces, limit):
     """An isothermal cloud collapses and is accreted by one sink. The total energy is far from
     conserved (energy_error ~ 1: accretion takes out the binding energy of the gas inside
     the accretion sphere, the shocked gas radiates), but e_tot + e_sinks + e_radiated is,
-    to the integration error: measured 1.33% (global) and 1.20% (individual steps) at N =
-    600, 1.33% / 1.51% at N = 1000.  With individual steps that needs the forces of the
-    active neighbours of accreted gas evaluated again before their opening kicks
-    (``Simulation._after_substep_event``): without that the budget was off by 5.1% at N =
-    600."""
-    sim, d = _cold_run(tmp_path, 600, ts)
+    to the integration error: measured at N = 600 1.33% (global steps), 3.70% (individual
+    steps) and 1.74% (individual steps with physics.sinks.substep_forces, which brings the
+    forces up to date after accretion between synchronisation points). The bookkeeping of
+    the neighbours' lost density between synchronisation points (``sinks.removed_density``)
+    matters: without any of it the individual-step budget was off by 5.1%."""
+    sim, d = _cold_run(tmp_path, 600, ts, substep_forces)
     assert sim.sinks.n == 1 and sim.gas.n < 60
     assert d["energy_error"][-1] > 0.5
     assert d["e_sinks"][-1] < -1.0 and d["e_radiated"][-1] > 1.0   # both large against E0 = -0.6
-    assert np.max(d["energy_budget_error"]) < 0.03
+    assert np.max(d["energy_budget_error"]) < limit
     e0 = d["e_tot"][0]
     closed = d["e_tot"] + d["e_sinks"] + d["e_radiated"]
     np.testing.assert_allclose(np.abs(closed - e0) / abs(e0), d["energy_budget_error"], rtol=1e-12, atol=1e-15)
     assert d["e_sinks"][0] == 0 and d["e_radiated"][0] == 0
+
+
+def test_removed_density_is_the_kernel_share_of_the_removed_particles():
+    """d rho_i = sum_r m_r W(|x_i - x_r|, H_i): the density solve with and without the
+    removed particles, at the same fixed H, differs by exactly that."""
+    from sphsim.physics import density as D
+    from sphsim.physics import tree as T
+    from sphsim.physics.kernels import KERNELS
+    from sphsim.physics.sinks import removed_density
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(-1, 1, size=(400, 3))
+    m = np.full(400, 1.0 / 400)
+    H = np.full(400, 0.45)
+    kid = KERNELS["cubic_spline"]
+    gone = np.arange(390, 400)
+    keep = np.arange(390)
+    box = np.zeros(3)
+
+    def rho_fixed(p, mm, h):
+        tr = T.build_tree(p, mm, 3)
+        return D.compute_density(tr, p, mm, h, 3, kid, 50, None, adaptive=False)[1]
+    full = rho_fixed(pos, m, H)
+    less = rho_fixed(pos[keep], m[keep], H[keep])
+    dr = removed_density(pos[keep], H[keep], pos[gone], m[gone], box, 3, kid)
+    np.testing.assert_allclose(full[keep] - less, dr, rtol=1e-10, atol=1e-14)
+    assert np.count_nonzero(dr) > 50

@@ -449,3 +449,119 @@ def test_step_limiter_names_dt_max_and_fits_a_run_without_hydro(tmp_path):
     sim.run()
     what, fix = sim.step_limiter()
     assert what.startswith("particle id") and "sinks" not in fix and "softening" in fix
+
+
+PM = """
+scenario: file
+units: code
+initial_conditions: {{path: {path}}}
+physics:
+  gravity: {{softening: {soft}}}
+  hydro: {{enabled: false}}
+  external_potential: {{type: point_mass, mass: 1.0}}
+integrator: {{eta_accel: 0.05}}
+time: {{t_end: {t_end}}}
+output: {{snapshot_dt: {t_end}, checkpoint_wall_s: 1.0e9}}
+"""
+
+
+def _pm_run(tmp_path, pos, vel, soft, t_end, name):
+    from sphsim.config import load_config
+    from sphsim.io.snapshot import write_snapshot
+    from sphsim.simulation import Simulation
+    from sphsim.state import ParticleState
+    from sphsim.units import make_units
+    pos = np.atleast_2d(np.asarray(pos, dtype=float))
+    g = ParticleState.from_arrays(pos, np.atleast_2d(np.asarray(vel, dtype=float)), np.full(pos.shape[0], 1e-9))
+    path = str(tmp_path / f"{name}.hdf5")
+    write_snapshot(path, 0.0, g, None, make_units("code"), 3, "test", "cubic_spline", "")
+    cfg = load_config(write_yaml(tmp_path / f"{name}.yaml", PM.format(path=path, soft=soft, t_end=t_end)))
+    sim = Simulation(cfg, str(tmp_path / name), log_stdout=False)
+    res = sim.run()
+    return res, read_diag(str(tmp_path / name))
+
+
+def test_an_eccentric_kepler_orbit_about_a_point_mass_keeps_its_energy(tmp_path):
+    """e = 0.5 about an unsoftened point mass (G M = 1, a = 1, pericentre 0.5) with a
+    softening of 2, larger than the orbit, that knows nothing of the point mass: the step's
+    length is also the distance to it, dt <= sqrt(eta r / |a|). Two orbits (t = 4 pi) keep
+    the energy to 5% (measured 2.9%; with the softening as the only length 10.3%: the same
+    KDK in numpy gives both figures, and 2.4% with softening 0.5, where r sets nothing)."""
+    e = 0.5
+    ra = 1.0 + e
+    va = np.sqrt((1.0 - e) / ra)          # apocentre speed for a = 1, G M = 1
+    res, rows = _pm_run(tmp_path, [ra, 0.0, 0.0], [0.0, va, 0.0], 2.0, 4 * np.pi, "kepler")
+    assert res.exit_code == 0, res.message
+    e_tot = np.array([float(r["e_tot"]) for r in rows])
+    assert e_tot[0] == pytest.approx(-0.5 * 1e-9, rel=1e-12)
+    err = np.max(np.abs(e_tot / e_tot[0] - 1.0))
+    assert 0.02 < err < 0.05
+
+
+def test_a_radial_plunge_into_a_point_mass_is_exit_3_not_an_energy_runaway(tmp_path):
+    """A cold cloud falling radially onto an unsoftened point mass (the extremes audit):
+    the energy had gone from -2.1 to +8.2e4 and the run exited 0. Now the steps shrink with
+    the distance to the mass and the energy-runaway guard (100 x the initial energy
+    content) stops the run: exit 3 with a checkpoint."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-1, 1, size=(400, 3))
+    x = x[np.sum(x ** 2, axis=1) < 1.0][:200]
+    res, rows = _pm_run(tmp_path, x, np.zeros_like(x), 0.01, 1.0, "plunge")
+    assert res.exit_code == 3, res.message
+    assert "energy" in res.message or "dt_min" in res.message
+    e0 = float(rows[0]["e_tot"])
+    assert all(abs(float(r["e_tot"]) - e0) < 101 * 2.5 * abs(e0) for r in rows)
+    assert glob.glob(str(tmp_path / "plunge" / "checkpoints" / "checkpoint_*.hdf5"))
+
+
+def _ball(n, seed=3):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, size=(4 * n, 3))
+    return np.ascontiguousarray(x[np.sum(x ** 2, axis=1) < 1.0][:n])
+
+
+def _file_start(tmp_path, pos, name, text=None, sets=()):
+    from sphsim.config import load_config
+    from sphsim.io.snapshot import write_snapshot
+    from sphsim.simulation import Simulation
+    from sphsim.state import ParticleState
+    from sphsim.units import make_units
+    g = ParticleState.from_arrays(pos, np.zeros_like(pos), np.full(pos.shape[0], 1.0 / pos.shape[0]),
+                                  u=np.full(pos.shape[0], 0.05))
+    path = str(tmp_path / f"{name}.hdf5")
+    write_snapshot(path, 0.0, g, None, make_units("code"), 3, "test", "cubic_spline", "")
+    text = text or ("scenario: file\nunits: code\ninitial_conditions: {{path: {path}}}\n"
+                    "physics: {{gravity: {{softening: 0.01}}, hydro: {{n_neighbours: 40}}}}\n"
+                    "time: {{t_end: 0.01}}\noutput: {{snapshot_dt: 0.01, checkpoint_wall_s: 1.0e9}}\n")
+    cfg = load_config(write_yaml(tmp_path / f"{name}.yaml", text.format(path=path)), list(sets))
+    return Simulation(cfg, str(tmp_path / name), log_stdout=False)
+
+
+def test_coincident_gas_particles_are_named_in_a_warning(tmp_path):
+    """100 particles at one point (the extremes audit): the run stops at dt_min (exit 3,
+    with a checkpoint) advising sinks and softening; the log now names the cause at the
+    start. (Duplicate pairs still run: test_exact_duplicate_particles.)"""
+    x = _ball(300)
+    x[:100] = x[0]
+    res = _file_start(tmp_path, x, "dup").run()
+    assert res.exit_code in (0, 3)
+    log = open(tmp_path / "dup" / "log.txt").read()
+    assert "99 gas particle(s) sit exactly on another one" in log
+    res = _file_start(tmp_path, _ball(300), "nodup").run()
+    assert "sit exactly on another" not in open(tmp_path / "nodup" / "log.txt").read()
+
+
+def test_a_fixed_h_without_neighbours_is_bad_input(tmp_path):
+    res = _sim(tmp_path, sphere(300, U_VIR), "hf", ["physics.hydro.smoothing=fixed", "physics.hydro.h_fixed=1e-9"]).run()
+    assert res.exit_code == 2 and "physics.hydro.h_fixed" in res.message
+    ok = _sim(tmp_path, sphere(300, U_VIR), "hf_ok", ["physics.hydro.smoothing=fixed", "physics.hydro.h_fixed=0.4"]).run()
+    assert ok.exit_code == 0, ok.message
+
+
+def test_positions_far_from_the_origin_warn(tmp_path):
+    sim = _file_start(tmp_path, _ball(300) + 1e12, "far")   # (at 1e15 they round onto each other)
+    sim.run()
+    assert "from the origin" in open(tmp_path / "far" / "log.txt").read()
+    sim = _file_start(tmp_path, _ball(300) + 10.0, "near")
+    sim.run()
+    assert "from the origin" not in open(tmp_path / "near" / "log.txt").read()

@@ -205,3 +205,44 @@ def test_overwrite_removes_what_was_made_of_the_old_run(tmp_path):
     cfg = load_config(str(tmp_path / "run.yaml"))
     assert Simulation(cfg, sim.outdir, overwrite=True, max_steps=1, log_stdout=False).run().exit_code == 0
     assert not os.path.exists(os.path.join(sim.outdir, "plots")) and not os.path.exists(os.path.join(sim.outdir, "movie.mp4"))
+
+
+def test_a_signal_inside_a_long_block_drops_it_and_checkpoints_its_start(tmp_path, monkeypatch):
+    """Individual steps: a signal was honoured only at the end of the block, which can take
+    minutes (a batch system's SIGKILL follows its SIGTERM sooner). Now a block whose end is
+    more than BLOCK_FINISH_S away is dropped: exit 130, the checkpoint holds the block's
+    start, and the resume equals the uninterrupted run bit for bit."""
+    from conftest import ROOT
+    sets = ["initial_conditions.n_particles=600", "time.t_end=0.6", "output.snapshot_dt=0.15",
+            "integrator.timesteps=individual", "output.checkpoint_wall_s=1e-6"]
+
+    def make(name):
+        return Simulation(load_config(os.path.join(ROOT, "configs", "evrard.yaml"), sets), str(tmp_path / name),
+                          log_stdout=False)
+    ref = make("ref")
+    assert ref.run().exit_code == 0
+    d = read_diagnostics(os.path.join(ref.outdir, "diagnostics.csv"))
+    assert d["n_substeps"][3] > 2
+    orig = Simulation.compute_forces
+    seen = {"n": 0}
+
+    def signalled(self, *a, **k):
+        orig(self, *a, **k)
+        if self.step == 2:
+            seen["n"] += 1
+            if seen["n"] == 2:   # (the second substep of block 3): as _on_sigint does
+                self._interrupted = True
+                self._signal_name = "SIGTERM"
+    monkeypatch.setattr(Simulation, "compute_forces", signalled)
+    monkeypatch.setattr(Simulation, "BLOCK_FINISH_S", 0.0)
+    sim = make("run")
+    res = sim.run()
+    assert res.exit_code == 130 and "the block was dropped" in res.message, res.message
+    ok, sc = _finite(ckpt.latest_checkpoint(sim.ckpt_dir))
+    assert ok and sc["step"] == 2
+    monkeypatch.undo()
+    again = Simulation(load_config(os.path.join(ROOT, "configs", "evrard.yaml"), sets), sim.outdir, resume=True,
+                       log_stdout=False)
+    assert again.run().exit_code == 0
+    assert diag_equal(ref.outdir, sim.outdir) == len(d["step"])
+    assert snapshots_equal(ref.outdir, sim.outdir) == 5

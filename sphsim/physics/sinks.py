@@ -61,10 +61,13 @@ Periodic boxes use minimum-image separations; sink positions are wrapped into th
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit, prange
 
 from .gravity import H_FACTOR, _pair
+from .kernels import kernel_norm, kernel_shape
 from .parallel import SMALL_ELEMENTWISE, one_thread
 from .tree import _box_dist2
 
@@ -481,6 +484,16 @@ def _merge(spos, svel, smass, sracc, sspin, sids, G, box):
     return alive
 
 
+@njit(cache=True, inline="always")
+def _sep2(pos, i, rpos, r, box):
+    """|x_i - x_r|^2, minimum image along the axes with box > 0."""
+    d2 = 0.0
+    for k in range(3):
+        dx = _mi(pos[i, k] - rpos[r, k], box[k])
+        d2 += dx * dx
+    return d2
+
+
 @njit(cache=True)
 def near_removed(pos, h, rpos, rh, box):
     """For each particle i: is some removed particle r within max(H_i, H_r) (minimum image
@@ -490,17 +503,39 @@ def near_removed(pos, h, rpos, rh, box):
     out = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         for r in range(rpos.shape[0]):
-            d2 = 0.0
-            for k in range(3):
-                dx = pos[i, k] - rpos[r, k]
-                L = box[k]
-                if L > 0.0 and abs(dx) > 0.5 * L:
-                    dx -= L * np.rint(dx / L)
-                d2 += dx * dx
+            d2 = _sep2(pos, i, rpos, r, box)
             hh = max(h[i], rh[r])
             if d2 < hh * hh:
                 out[i] = True
                 break
+    return out
+
+
+@njit(cache=True)
+def removed_density(pos, h, rpos, rmass, box, ndim, kid):
+    """The density each particle i loses when the particles r leave its kernel sum, at
+    fixed support radius H_i (the summand of Price 2012 eq. 10):
+
+        d rho_i = sum_r m_r W(|x_i - x_r|, H_i),   W = C_d w(q) / H^d,  q = r / H;
+
+    0 where no removed particle lies within H_i (minimum image where box > 0).
+    O(len(pos) x len(rpos)), for the few particles a sink event removes."""
+    n = pos.shape[0]
+    out = np.zeros(n)
+    c = kernel_norm(ndim, kid)
+    for i in range(n):
+        H = h[i]
+        if not H > 0.0:
+            continue
+        s = 0.0
+        for r in range(rpos.shape[0]):
+            d2 = _sep2(pos, i, rpos, r, box)
+            if d2 < H * H:
+                q = math.sqrt(d2) / H
+                if q < 1.0:
+                    s += rmass[r] * kernel_shape(q, ndim, kid)
+        if s > 0.0:
+            out[i] = c * s / H ** ndim
     return out
 
 
