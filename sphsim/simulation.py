@@ -1125,7 +1125,9 @@ class Simulation:
     def _loop(self, t_end: float, ck_wall: float) -> RunResult:
         mods = self.forces.active_modules() + (["sinks"] if self.sinks_on else [])
         self.log(f"sphsim: scenario {self.cfg['scenario']}, {self.gas.n} gas particles, {self.sinks.n} sinks, "
-                 f"{self.ndim}D, units {self.units.length}/{self.units.mass}/{self.units.time}, G = {self.G:.6g}")
+                 f"{self.ndim}D, " + ("code units" if self.units.is_code else
+                                      f"units {self.units.length}/{self.units.mass}/{self.units.time}")
+                 + f", G = {self.G:.6g}")
         self.log("active modules: " + (", ".join(mods) if mods else "none (ballistic drift)"))
         for note in getattr(self, "_ic_notes", []):
             self.log("note: " + note)
@@ -1272,8 +1274,10 @@ class Simulation:
             since = " since the resume" if self._bound_updates0 else ""
             b = self.updates_bound
             bs = f"{b:,.0f}" if b >= 100 else f"{b:.3g}"
+            hint = ("" if self.individual or upd / b < 2.0 else
+                    f"; integrator.timesteps: individual can save up to that factor")
             self.log(f"particle updates{since} {upd:,}; criterion bound {bs} (every particle "
-                     f"at exactly its own step: {upd / b:.2f}x fewer)")
+                     f"at exactly its own step: {upd / b:.2f}x fewer{hint})")
         return RunResult(code, msg, self.step, self.t)
 
     def _check_fixed_h(self) -> None:
