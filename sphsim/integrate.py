@@ -340,7 +340,7 @@ def _wake_need(rung, query, offs, idx, max_jump, active):
 
 
 def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, dudt, ndim,
-            max_jump=2):
+            max_jump=2, cuts_out=None):
     """Wake-up part of the Saitoh & Makino (2009) limiter for block steps, in place.
 
     After the active particles ``query`` got new rungs at tick ``now``, an inactive
@@ -355,7 +355,8 @@ def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, 
 
     with L_new = t_w - tbeg_j and a_j the acceleration of that opening kick, so that the
     step closes at t_w with the usual half kick as a KDK step of length L_new.  rung_j
-    becomes r'.  Returns the number of particles woken.
+    becomes r'.  Returns the number of particles woken; a list ``cuts_out`` receives
+    (woken indices, their (L - L_new) tau / 2), for the energy budget's mirror of the cut.
     """
     offs, idx = lists
     if idx.shape[0] == 0:
@@ -380,4 +381,6 @@ def wake_up(rung, length, tbeg, query, active, lists, now, R, tau, vel, acc, u, 
         u[cand] -= cut * dudt[cand]
     length[cand] = new_len
     rung[cand] = need[cand]
+    if cuts_out is not None:
+        cuts_out.append((cand, cut))
     return int(cand.size)

@@ -742,7 +742,7 @@ class Simulation:
         if hyd_u:
             g.u += 0.5 * dt_i * g.dudt
         # the radiated heat (barotropic / isothermal gas), integrated as the kicks integrate u
-        # (the wake-up's correction of an opening kick is not mirrored: docs/sinks.md)
+        # (the wake-up's correction of an opening kick is mirrored below)
         rad = self.forces.radiates
         if rad:
             self.e_radiated += float(np.sum(self.forces.heating(g, slice(None)) * (0.5 * dt_i)))
@@ -828,8 +828,13 @@ class Simulation:
                     if rad:
                         self.e_radiated += float(np.sum(self.forces.heating(g, idx) * (0.5 * tau * length[idx])))
                     if ic["wakeup"] and lists is not None:
+                        cuts = [] if rad else None
                         self.woken += integrate.wake_up(rung, length, tbeg, idx, active, lists, nxt, R, tau,
-                                                        g.vel, g.acc, g.u if hyd_u else None, g.dudt, nd)
+                                                        g.vel, g.acc, g.u if hyd_u else None, g.dudt, nd,
+                                                        cuts_out=cuts)
+                        if cuts:   # the shortened opening kicks integrate less heat
+                            wk, cut = cuts[0]
+                            self.e_radiated -= float(np.sum(self.forces.heating(g, wk) * cut))
                     if self.sinks.n:
                         ssteps = integrate.sink_timesteps(self.sinks, ic["eta_accel"], self.box, self._sink_pair_length)
                         sink_len = int(1 << (R - int(integrate.rungs_for(np.array([ssteps.min()]), block_dt, R)[0])))

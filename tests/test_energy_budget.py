@@ -155,3 +155,36 @@ def test_removed_density_is_the_kernel_share_of_the_removed_particles():
     dr = removed_density(pos[keep], H[keep], pos[gone], m[gone], box, 3, kid)
     np.testing.assert_allclose(full[keep] - less, dr, rtol=1e-10, atol=1e-14)
     assert np.count_nonzero(dr) > 50
+
+
+def test_radiated_heat_integral_mirrors_every_kick_of_u_including_the_wake_ups(tmp_path, monkeypatch):
+    """e_radiated integrates the heating as the KDK kicks would integrate u. Checked on an
+    adiabatic blast with individual steps, where the kicks do integrate u: with the heating
+    replaced by m du/dt, the integral must equal sum m (u_end - u_0) to round-off. The
+    blast wakes particles up (Saitoh & Makino 2009), whose opening kicks are then cut short
+    (``integrate.wake_up``): without mirroring those cuts the integral missed the change of
+    u by 1.0e-9 of it here (21 particles woken), 1e3 times the round-off (7e-16)."""
+    from sphsim.config import load_config
+    from sphsim.simulation import Simulation
+    monkeypatch.setattr(ForceCalculator, "radiates", property(lambda self: True))
+    monkeypatch.setattr(ForceCalculator, "heating", lambda self, gas, idx: gas.mass[idx] * gas.dudt[idx])
+    p = tmp_path / "blast.yaml"
+    p.write_text("""scenario: sedov
+dimensions: 2
+units: code
+domain: {periodic: true}
+initial_conditions: {n_particles: 900, seed: 1, pressure: 0.01}
+physics:
+  gravity: {enabled: false}
+  eos: {type: adiabatic, gamma: 1.6667}
+integrator: {timesteps: individual, courant: 0.2}
+time: {t_end: 0.02}
+output: {snapshot_dt: 0.01}
+""")
+    sim = Simulation(load_config(str(p)), str(tmp_path / "blast"), log_stdout=False)
+    e_u0 = float(np.sum(sim.gas.mass * sim.gas.u))
+    assert sim.run().exit_code == 0
+    assert sim.woken > 0
+    du = float(np.sum(sim.gas.mass * sim.gas.u)) - e_u0   # < 0: heat becomes motion
+    assert abs(du) > 0.1
+    assert abs(sim.e_radiated - du) < 1e-12 * abs(du)
