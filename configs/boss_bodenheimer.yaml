@@ -28,7 +28,7 @@ physics:
     method: tree                 # Barnes-Hut tree
     theta: 0.7                   # opening angle
     softening: 5.0               # Plummer-equivalent softening [au]
-    adaptive_softening: true     # gas softened by max(softening, H/2.8)
+    adaptive_softening: true     # gas softened by max(softening, H/2.8), with the energy-conserving term (Price & Monaghan 2007)
   hydro:
     enabled: true                # SPH
     kernel: cubic_spline         # M4 kernel

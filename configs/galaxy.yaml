@@ -21,7 +21,7 @@ physics:
     method: tree                 # Barnes-Hut tree
     theta: 0.7                   # opening angle
     softening: 0.2               # Plummer-equivalent softening [kpc]
-    adaptive_softening: true     # gas softened by max(softening, H/2.8)
+    adaptive_softening: true     # gas softened by max(softening, H/2.8), with the energy-conserving term (Price & Monaghan 2007)
   hydro:
     enabled: true                # SPH
     kernel: cubic_spline         # M4 kernel

@@ -97,6 +97,7 @@ class GravityCfg(_M):
     softening: float = Field(0.01, gt=0.0, description="Plummer-equivalent softening length (spline softening, Newtonian beyond 2.8x)")
     multipole: Literal[1, 2] = Field(2, description="1: monopole, 2: monopole + quadrupole")
     adaptive_softening: bool = Field(False, description="soften gas with its SPH support: eps = max(softening, H / 2.8), where the spline softening becomes Newtonian at H")
+    softening_correction: bool = Field(True, description="with adaptive_softening: the force term that makes it conserve energy (Price & Monaghan 2007); false: without it (runs before 2026-12-15)")
     leaf_size: int = Field(16, ge=1, le=256, description="maximum particles per tree leaf")
 
 
@@ -566,7 +567,7 @@ def physics_hash(cfg: dict) -> str:
 # keys added after runs were made with an earlier sphsim, with the value that reproduces
 # the behaviour of those runs: a resumed old run continues with the physics it started with
 LEGACY_VALUES = {"integrator.predict": False, "physics.sinks.gravity_softening": "accretion_radius",
-                 "physics.sinks.substep_forces": False}
+                 "physics.sinks.substep_forces": False, "physics.gravity.softening_correction": False}
 
 
 def fill_legacy(old: dict, new: dict) -> list[str]:
@@ -627,8 +628,11 @@ def _default_of(key: str):
 
 
 def resume_mismatch(old: dict, new: dict, prefix: str = "") -> Optional[str]:
-    """First dotted key (outside time.t_end, output.*, description) whose value differs."""
-    for k in sorted(set(old) | set(new)):
+    """First dotted key (outside time.t_end, output.*, description) whose value differs;
+    ``scenario`` and ``dimensions`` first (another scenario differs in many keys, and the
+    scenario is the one to name)."""
+    first = [k for k in ("scenario", "dimensions") if not prefix and (k in old or k in new)]
+    for k in first + sorted((set(old) | set(new)) - set(first)):
         full = f"{prefix}{k}"
         if full in ("time.t_end", "description") or full.startswith("output"):
             continue

@@ -234,6 +234,7 @@ class ForceCalculator:
             if capped and self.capped is None:
                 self.capped = (int(gas.ids[capped[0][0]]), float(capped[0][1]))
             T.tree_set_hmax(tree, gas.h)
+            zsoft = self._softening_z(gas, sinks, tree) if self.soft_corr else None
             self.stats.add("density", _t.perf_counter() - t0)
             self.calls["density"] += 1
             e = self.ecfg
@@ -272,7 +273,8 @@ class ForceCalculator:
             a_h, dudt, vsig, divv, curlv = hydro.hydro_forces(
                 tree, gas.pos, vel, gas.mass, gas.h, gas.rho, gas.P, gas.cs, gas.omega, gas.alpha,
                 self.ndim, self.kid, self.box, visc_form=0 if v["form"] == "signal" else 1, beta=float(v["beta"]),
-                balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u, **rows)
+                balsara=v["switch"] == "balsara", conductivity=float(v["conductivity"]), u=u,
+                grav_z=zsoft, **rows)
             acc += a_h
             # du/dt of every EOS: only adiabatic gas integrates it into u; for the others it
             # gives the heat they radiate (``heating``, the energy budget)
@@ -400,6 +402,38 @@ class ForceCalculator:
         self._stale = None
         return self.tree
 
+    @property
+    def soft_corr(self) -> bool:
+        """The adaptive-softening force term is on (``physics.gravity.softening_correction``
+        with ``adaptive_softening``, gravity and adaptive-h hydro)."""
+        g = self.gcfg
+        return bool(self.gravity and self.hydro and g["adaptive_softening"] and g.get("softening_correction", False)
+                    and self.hcfg["smoothing"] == "adaptive")
+
+    def _softening_z(self, gas, sinks, tree):
+        """Z of the adaptive-softening term (``gravity.softening_grad_h``) for every particle:
+        computed for the particles the density solve just solved, from their gather rows at
+        the final H; the others (inactive, individual steps) keep their stored Z. Stored in
+        ``gas.zsoft``."""
+        from sphsim.physics import gravity as Gm
+        from sphsim.physics import tree as T
+        c = self.candidates
+        if c is not None:
+            solved, offs, nbr = c
+        else:
+            act = self._gactive
+            solved = np.arange(gas.n, dtype=np.int64) if act is None else np.flatnonzero(act)
+            offs, nbr = T.neighbours_gather(tree, gas.pos, np.ascontiguousarray(gas.pos[solved]), gas.h[solved],
+                                            self.box)
+        eps = self.softening(gas)
+        seps = self.sink_softening(sinks) if sinks.n else np.zeros(0)
+        z = Gm.softening_grad_h(solved, offs, nbr, gas.pos, gas.mass, gas.h, gas.rho, gas.omega, eps,
+                                float(self.gcfg["softening"]), self.ndim, sinks.pos, sinks.mass, seps, self.G)
+        zs = gas.zsoft.copy() if gas.zsoft.shape[0] == gas.n else np.zeros(gas.n)
+        zs[solved] = z
+        gas.zsoft = zs
+        return zs
+
     def _balsara_prev(self, gas):
         """Stored (div v, |curl v|) of every particle from its last force evaluation, for the
         inactive neighbours' Balsara factors (None: recompute them; see hydro_forces)."""
@@ -436,7 +470,7 @@ class ForceCalculator:
             self._gactive = None
             self._grefit = False
         idx = np.flatnonzero(active)
-        for name in ("acc", "dudt", "pot", "h", "rho", "omega", "P", "cs", "vsig", "divv", "curlv"):
+        for name in ("acc", "dudt", "pot", "h", "rho", "omega", "P", "cs", "vsig", "divv", "curlv", "zsoft"):
             a, b = getattr(gas, name), getattr(scratch, name)
             if b is not a:
                 a[idx] = b[idx]

@@ -1021,6 +1021,10 @@ class Simulation:
         drho = removed_density(gas.pos, gas.h, g.pos[rem], g.mass[rem], self.box, self.ndim, F.kid)
         aff = np.flatnonzero(drho > 0.0)
         w0 = F.thermal_specific(gas)
+        adapt = F.gravity and bool(F.gcfg["adaptive_softening"])
+        if adapt:
+            eps0 = F.softening(gas)
+            h_new = gas.h.copy()
         if sel.size:
             m = np.zeros(gas.n, dtype=np.bool_)
             m[sel] = True
@@ -1031,9 +1035,29 @@ class Simulation:
             # the re-evaluated ones: their actual new density and thermal energy
             self.e_sinks += float(np.sum(gas.mass[sel] * (w0[sel] - F.thermal_specific(gas)[sel])))
             aff = aff[~m[aff]]
+            if adapt:
+                h_new[sel] = gas.h[sel]
         if aff.size:
             w1 = F.thermal_specific_at(np.maximum(gas.rho[aff] - drho[aff], 1e-300), gas.u[aff])
             self.e_sinks += float(np.sum(gas.mass[aff] * (w0[aff] - w1)))
+        if adapt:
+            # adaptive softening: the survivors' H grows with the gas gone, and their
+            # softening with it. Global steps book that in the evaluation after the event;
+            # here H is re-solved only at each survivor's next force time, so its change is
+            # estimated now, by one Newton step of the density solve from the fixed-H loss
+            # (H' = H (1 + d rho / (ndim Omega rho))), and its potential energy booked
+            if aff.size:
+                r = gas.rho[aff]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    grow = np.where(r > 0.0, drho[aff] / (self.ndim * gas.omega[aff] * r), 0.0)
+                h_new[aff] = gas.h[aff] * (1.0 + np.clip(grow, 0.0, 1.0))
+            eps1 = np.maximum(float(F.gcfg["softening"]), h_new / 2.8)
+            x = np.flatnonzero(eps1 != eps0)
+            if x.size:
+                from sphsim.physics.gravity import softening_change_energy
+                seps = F.sink_softening(sinks) if sinks.n else np.zeros(0)
+                self.e_sinks -= softening_change_energy(x, gas.pos, gas.mass, eps0, eps1, sinks.pos, sinks.mass,
+                                                        seps, F.G)
 
     def _neighbour_lists(self, query):
         """Gather lists (r < H_i) of particles ``query`` from the current tree, or None when

@@ -41,19 +41,23 @@ class ParticleState:
     divv: np.ndarray
     vsig: np.ndarray   # maximum signal speed seen by the particle in the last force pass
     curlv: np.ndarray = None  # |curl v| at the particle's last force evaluation (Balsara switch)
+    zsoft: np.ndarray = None  # adaptive-softening coefficient Z of the last evaluation (gravity.softening_grad_h)
 
     def __post_init__(self):
         if self.curlv is None:   # checkpoints written before curlv was stored
             self.curlv = np.zeros(self.mass.shape[0])
+        if self.zsoft is None:   # checkpoints written before zsoft was stored
+            self.zsoft = np.zeros(self.mass.shape[0])
 
     ARRAYS = ("pos", "vel", "mass", "ids", "u", "h", "rho", "P", "cs", "acc", "dudt",
-              "pot", "omega", "alpha", "divv", "vsig", "curlv")
+              "pot", "omega", "alpha", "divv", "vsig", "curlv", "zsoft")
 
     @classmethod
     def empty(cls, n: int) -> "ParticleState":
         return cls(pos=_z(n, 3), vel=_z(n, 3), mass=_z(n), ids=np.arange(n, dtype=np.uint64),
                    u=_z(n), h=_z(n), rho=_z(n), P=_z(n), cs=_z(n), acc=_z(n, 3), dudt=_z(n),
-                   pot=_z(n), omega=np.ones(n), alpha=_z(n), divv=_z(n), vsig=_z(n), curlv=_z(n))
+                   pot=_z(n), omega=np.ones(n), alpha=_z(n), divv=_z(n), vsig=_z(n), curlv=_z(n),
+                   zsoft=_z(n))
 
     @classmethod
     def from_arrays(cls, pos, vel, mass, u=None, h=None, ids=None) -> "ParticleState":

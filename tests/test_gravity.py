@@ -534,3 +534,61 @@ def test_point_walk_opening_criterion_switches_at_the_documented_theta():
     lo, hi = _opening_jump(lambda th: gravity_tree_at(tree, cpos, cm, 0.0, pt, 0.0, 1.0, th)[0][0],
                            theta_c)
     assert np.linalg.norm(lo - exact) < np.linalg.norm(hi - exact)
+
+
+@pytest.mark.parametrize("ndim,floor", [(3, 0.02), (3, 0.25), (2, 0.1)])   # all adaptive; some at the floor
+def test_adaptive_softening_force_is_the_gradient_of_the_potential_energy(ndim, floor):
+    """With eps_i = max(floor, H_i / 2.8) the potential energy depends on the positions
+    through H too; the Price & Monaghan (2007) term (gravity.softening_grad_h, added by
+    hydro_forces) makes the force exactly -grad E_pot / m. Checked against central finite
+    differences of E_pot (direct sums, density re-solved to 1e-13, pressure ~0, a sink in
+    the cloud; 2D too): measured max relative error 1.8e-7 / 1.7e-7 / 8.3e-8 (finite-difference
+    noise) with the term, 0.15 / 0.039 / 0.16 without it (softening_correction: false)."""
+    from sphsim.config import resolve
+    from sphsim.forces import ForceCalculator
+    from sphsim.state import ParticleState, SinkState
+    n = 300
+    rng = np.random.default_rng(3)
+    pos = rng.normal(size=(n, 3)) * np.where(rng.uniform(size=(n, 1)) < 0.3, 0.2, 1.0)
+    if ndim == 2:
+        pos[:, 2] = 0.0
+    m = rng.uniform(0.5, 1.5, n) / n
+    sinks = SinkState.empty(0)
+    sinks.append(np.zeros(3), np.zeros(3), 0.3, 9999, 0.05)
+    err = {}
+    for corr in (True, False):
+        cfg = resolve({"scenario": "uniform_sphere", "units": "code", "dimensions": ndim, "physics": {
+            "gravity": {"method": "direct", "softening": floor, "adaptive_softening": True,
+                        "softening_correction": corr},
+            "hydro": {"h_tolerance": 1e-13}, "eos": {"type": "isothermal", "cs": 1e-8},
+            "viscosity": {"alpha": 0.0, "beta": 0.0, "switch": "none"}}})
+        fc = ForceCalculator(cfg, 1.0, np.zeros(3))
+        assert fc.soft_corr == corr
+
+        def state(p, h=None):
+            g = ParticleState.from_arrays(p, np.zeros((n, 3)), m, u=np.ones(n), h=h)
+            g.alpha[:] = 0.0
+            return g
+
+        g0 = state(pos)
+        fc.compute(g0, sinks)
+        frac = np.mean(g0.h / 2.8 > floor)
+        assert (frac == 1.0) if floor == 0.02 else (0.5 < frac < 0.9)
+        assert fc.ndim == ndim
+
+        def energy(p):
+            g = state(p, g0.h.copy())
+            fc.compute(g, sinks)
+            return fc.potential_energy(g, sinks)
+
+        d, e = 1e-6, []
+        for k in rng.choice(n, 8, replace=False):
+            for ax in range(ndim):
+                pp, pm = pos.copy(), pos.copy()
+                pp[k, ax] += d
+                pm[k, ax] -= d
+                fd = -(energy(pp) - energy(pm)) / (2 * d) / m[k]
+                e.append(abs(fd - g0.acc[k, ax]) / np.linalg.norm(g0.acc[k]))
+        err[corr] = max(e)
+    assert err[True] < 2e-6
+    assert err[False] > 1e-2

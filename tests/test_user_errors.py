@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 import pytest
 from typer.testing import CliRunner
 
@@ -130,3 +132,23 @@ def test_one_snapshot_rendered_among_a_runs_frames_invalidates_their_state(tiny_
     r = runner.invoke(app, ["movie", d, "--resolution", "32"])
     assert r.exit_code == 0 and "rendering all 3 again" in _err(r)
     assert os.path.exists(state)
+
+
+def test_resume_with_another_scenario_names_the_scenario_key():
+    """Another scenario differs in many keys; the --resume refusal names `scenario`, not the
+    first differing key in alphabetical order (initial_conditions.internal_energy)."""
+    from sphsim.config import resolve, resume_mismatch
+    old = resolve({"scenario": "evrard", "units": "code"})
+    new = resolve({"scenario": "plummer", "units": "code"})
+    assert resume_mismatch(old, new) == "scenario"
+    assert resume_mismatch(old, resolve({"scenario": "evrard", "units": "code",
+                                         "physics": {"gravity": {"theta": 0.5}}})) == "physics.gravity.theta"
+
+
+def test_bad_particle_in_an_initial_conditions_file_names_the_fix(tmp_path):
+    from sphsim.io.snapshot import SnapshotError, validate_particles
+    from sphsim.state import ParticleState
+    g = ParticleState.from_arrays(np.zeros((3, 3)), np.zeros((3, 3)), np.ones(3), u=np.ones(3), h=np.ones(3))
+    g.u[1] = -1.0
+    with pytest.raises(SnapshotError, match=r"particle index 1 .*fix or remove that particle"):
+        validate_particles(g, "ic.hdf5")

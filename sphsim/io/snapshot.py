@@ -389,13 +389,16 @@ def validate_particles(gas: ParticleState, path: str = "input") -> None:
         a = getattr(gas, name)
         if not np.all(np.isfinite(a)):
             bad = int(np.argmax((~np.isfinite(a.reshape(a.shape[0], -1))).any(axis=1)))
-            raise SnapshotError(f"'{path}': non-finite {name} for particle index {bad} (id {int(gas.ids[bad])})")
+            raise SnapshotError(f"'{path}': non-finite {name} for particle index {bad} (id {int(gas.ids[bad])}): "
+                                f"every value must be a finite number; fix or remove that particle in the file")
     if np.any(gas.mass <= 0):
         bad = int(np.argmax(gas.mass <= 0))
-        raise SnapshotError(f"'{path}': particle index {bad} has non-positive mass {gas.mass[bad]}")
+        raise SnapshotError(f"'{path}': particle index {bad} has non-positive mass {gas.mass[bad]}: masses "
+                            f"must be > 0; fix or remove that particle in the file")
     if np.any(gas.u < 0):
         bad = int(np.argmax(gas.u < 0))
-        raise SnapshotError(f"'{path}': particle index {bad} has negative internal energy {gas.u[bad]}")
+        raise SnapshotError(f"'{path}': particle index {bad} has negative internal energy {gas.u[bad]}: "
+                            f"InternalEnergy must be >= 0; fix or remove that particle in the file")
 
 
 def _units_from_factors(UL, UM, Ut, code: bool = True) -> Units:

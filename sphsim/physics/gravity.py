@@ -995,6 +995,151 @@ def _direct(pos, mass, eps, tpos, teps, tself, G):
     return acc, pot
 
 
+@njit(cache=True, inline="always")
+def _dw_deps(r2, h):
+    """d w / d eps of the spline-softened pair potential w(r, h) of ``_pair`` (G = 1, per
+    unit source mass), h = 2.8 eps: with u = r / h and w = f(u) / h,
+
+        d w / d h = -(f + u f') / h^2
+                  = -(-14/5 + 16 u^2 - 48 u^4 + 192/5 u^5) / h^2          u < 1/2
+                  = -(-16/5 + 32 u^2 - 64 u^3 + 48 u^4 - 64/5 u^5) / h^2  1/2 <= u < 1
+                  = 0                                                     u >= 1,
+
+    continuous at u = 1/2 and 0 at u = 1; d w / d eps = 2.8 d w / d h (> 0: a larger
+    softening makes the potential shallower)."""
+    hinv = 1.0 / h
+    u = np.sqrt(r2) * hinv
+    if u >= 1.0:
+        return 0.0
+    u2 = u * u
+    if u < 0.5:
+        g = -2.8 + u2 * (16.0 + u2 * (-48.0 + 38.4 * u))
+    else:
+        g = -3.2 + u2 * (32.0 + u * (-64.0 + u * (48.0 - 12.8 * u)))
+    return -H_FACTOR * g * hinv * hinv
+
+
+@njit(cache=True, parallel=True)
+def _softening_xi(targets, offs, nbr, pos, mass, eps, spos, smass, seps, G, xi):
+    """xi[a] = d/d eps_i of sum_j m_j phi(r_ij, max(eps_i, eps_j)) for i = targets[a], over
+    the j of row a (which must hold every j with r_ij < 2.8 eps_i) and the sinks: only the
+    pairs whose softening is eps_i (eps_j < eps_i) depend on it."""
+    for a in prange(targets.shape[0]):
+        i = targets[a]
+        ei = eps[i]
+        h = H_FACTOR * ei
+        s = 0.0
+        for p in range(offs[a], offs[a + 1]):
+            j = nbr[p]
+            if j == i or not (eps[j] < ei):
+                continue
+            dx = pos[j, 0] - pos[i, 0]
+            dy = pos[j, 1] - pos[i, 1]
+            dz = pos[j, 2] - pos[i, 2]
+            s += mass[j] * _dw_deps(dx * dx + dy * dy + dz * dz, h)
+        for k in range(spos.shape[0]):
+            if seps[k] < ei:
+                dx = spos[k, 0] - pos[i, 0]
+                dy = spos[k, 1] - pos[i, 1]
+                dz = spos[k, 2] - pos[i, 2]
+                s += smass[k] * _dw_deps(dx * dx + dy * dy + dz * dz, h)
+        xi[a] = G * s
+
+
+def softening_grad_h(targets, offs, nbr, pos, mass, h, rho, omega, eps, floor, ndim,
+                     spos, smass, seps, G):
+    """The coefficient Z_i of the force term that adaptive softening needs to conserve
+    energy (Price & Monaghan 2007, MNRAS 374, 1347, sec. 2.3-2.4), for i = targets[a].
+
+    With eps_i = max(floor, H_i / 2.8) and the pair softening max(eps_i, eps_j), the
+    potential energy E = sum_pairs m_i m_j phi(r_ij, max(eps_i, eps_j)) depends on the
+    positions through the smoothing lengths too. With xi_i = dE/d eps_i / m_i
+    (``_softening_xi``), chi_i = d eps_i / d rho_i = -H_i / (2.8 ndim rho_i) where
+    eps_i = H_i / 2.8 (0 at the floor) and the grad-h derivative
+    d rho_i / d x_k = (1 / Omega_i) sum_j m_j grad_i W_ij(H_i) (delta_ik - delta_jk), the
+    force -dE/dx_k / m_k has the extra term
+
+        a_k = -sum_j m_j [Z_k grad_k W_kj(H_k) + Z_j grad_k W_kj(H_j)],
+        Z_i = xi_i chi_i / Omega_i,
+
+    which has the form of the SPH pressure term with P_i / (Omega_i rho_i^2) -> Z_i (PM07
+    eq. 27 with their symmetrised softening replaced by our max rule); ``hydro_forces``
+    (``grav_z``) adds it. Z < 0: the term pulls. Returns Z (len(targets))."""
+    t = np.ascontiguousarray(targets, dtype=np.int64)
+    xi = np.zeros(t.shape[0])
+    if t.shape[0]:
+        with one_thread(t.shape[0] < 256):
+            _softening_xi(t, np.ascontiguousarray(offs, dtype=np.int64), np.ascontiguousarray(nbr, dtype=np.int64),
+                          pos, mass, eps, np.ascontiguousarray(spos, dtype=np.float64).reshape(-1, 3),
+                          np.ascontiguousarray(smass, dtype=np.float64), np.ascontiguousarray(seps, dtype=np.float64),
+                          float(G), xi)
+    ht = h[t]
+    adaptive = ht / H_FACTOR > floor
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chi = np.where(adaptive, -ht / (H_FACTOR * ndim * rho[t]), 0.0)
+        z = np.where(adaptive, xi * chi / omega[t], 0.0)
+    return z
+
+
+@njit(cache=True)
+def _eps_change_energy(xidx, pos, mass, eps0, eps1, spos, smass, seps):
+    """Potential-energy change (G = 1) when the softenings of the particles xidx change from
+    eps0 to eps1 (the others keep theirs: eps1 = eps0 there), pair softening max(eps_i,
+    eps_j): sum over the pairs with at least one end in xidx, each once, and the pairs with
+    the sinks. Only pairs whose softening changed and that lie within 2.8 times it
+    contribute. Fixed summation order."""
+    n = pos.shape[0]
+    inx = np.zeros(n, dtype=np.bool_)
+    for a in range(xidx.shape[0]):
+        inx[xidx[a]] = True
+    tot = 0.0
+    for a in range(xidx.shape[0]):
+        i = xidx[a]
+        s = 0.0
+        for j in range(n):
+            if j == i or (inx[j] and j < i):   # a pair inside xidx: once, from its larger index
+                continue
+            e0 = max(eps0[i], eps0[j])
+            e1 = max(eps1[i], eps1[j])
+            if e0 == e1:
+                continue
+            dx = pos[j, 0] - pos[i, 0]
+            dy = pos[j, 1] - pos[i, 1]
+            dz = pos[j, 2] - pos[i, 2]
+            r2 = dx * dx + dy * dy + dz * dz
+            hm = H_FACTOR * max(e0, e1)
+            if r2 >= hm * hm:
+                continue
+            s += mass[j] * (_pair(r2, H_FACTOR * e1)[1] - _pair(r2, H_FACTOR * e0)[1])
+        for k in range(spos.shape[0]):
+            e0 = max(eps0[i], seps[k])
+            e1 = max(eps1[i], seps[k])
+            if e0 == e1:
+                continue
+            dx = spos[k, 0] - pos[i, 0]
+            dy = spos[k, 1] - pos[i, 1]
+            dz = spos[k, 2] - pos[i, 2]
+            r2 = dx * dx + dy * dy + dz * dz
+            s += smass[k] * (_pair(r2, H_FACTOR * e1)[1] - _pair(r2, H_FACTOR * e0)[1])
+        tot += mass[i] * s
+    return tot
+
+
+def softening_change_energy(idx, pos, mass, eps0, eps1, spos, smass, seps, G):
+    """E_pot(eps1) - E_pot(eps0) for softenings that differ only at the particles ``idx``
+    (direct pair sums, with the sinks; see ``_eps_change_energy``)."""
+    idx = np.ascontiguousarray(idx, dtype=np.int64)
+    if idx.shape[0] == 0:
+        return 0.0
+    return float(G) * _eps_change_energy(idx, np.ascontiguousarray(pos, dtype=np.float64),
+                                         np.ascontiguousarray(mass, dtype=np.float64),
+                                         np.ascontiguousarray(eps0, dtype=np.float64),
+                                         np.ascontiguousarray(eps1, dtype=np.float64),
+                                         np.ascontiguousarray(spos, dtype=np.float64).reshape(-1, 3),
+                                         np.ascontiguousarray(smass, dtype=np.float64),
+                                         np.ascontiguousarray(seps, dtype=np.float64))
+
+
 @njit(cache=True, parallel=True)
 def _scatter_back(acc_s, pot_s, order):
     n = order.shape[0]

@@ -498,6 +498,47 @@ def _divcurl_packed(targets, pk, rho, omega, cs, offs, nbr, ndim, kid, box, divv
                 nflag[a] = nf
 
 
+@njit(parallel=True, cache=True)
+def _softening_term(targets, offs, nbr, eoffs, enbr, pos, invh, fac, mass, Z, ndim, kid, box,
+                    acc):
+    """acc[i] += -sum_j m_j [Z_i F_ij(H_i) + Z_j F_ij(H_j)] e_ij for i = targets[a] over row
+    a of (offs, nbr) and of (eoffs, enbr) (disjoint rows holding every j within max(H_i,
+    H_j)), with F the kernel's radial derivative as in the pressure term (Fi = fac_i
+    W'(r / H_i)) and e_ij the unit vector from j to i: the adaptive-softening term of
+    ``gravity.softening_grad_h`` (Price & Monaghan 2007)."""
+    per = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
+    for a in prange(targets.shape[0]):
+        i = targets[a]
+        zi = Z[i]
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        for part in range(2):
+            o = offs if part == 0 else eoffs
+            nb = nbr if part == 0 else enbr
+            for p in range(o[a], o[a + 1]):
+                j = nb[p]
+                dx = pos[i, 0] - pos[j, 0]
+                dy = pos[i, 1] - pos[j, 1]
+                dz = pos[i, 2] - pos[j, 2]
+                if per:
+                    dx = min_image(dx, box[0])
+                    dy = min_image(dy, box[1])
+                    dz = min_image(dz, box[2])
+                r = math.sqrt(dx * dx + dy * dy + dz * dz)
+                if r == 0.0:
+                    continue
+                Fi = fac[i] * _dshape_masked(r * invh[i], ndim, kid)
+                Fj = fac[j] * _dshape_masked(r * invh[j], ndim, kid)
+                g = -mass[j] * (zi * Fi + Z[j] * Fj) / r
+                ax += g * dx
+                ay += g * dy
+                az += g * dz
+        acc[i, 0] += ax
+        acc[i, 1] += ay
+        acc[i, 2] += az
+
+
 def n_chunks():
     """Work chunks of the packed pair loops (each allocates its scratch rows once): 16 per
     thread, for load balance (results do not depend on it)."""
@@ -542,7 +583,7 @@ def _active_index(active, n, name="active"):
 def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, box,
                  visc_form=0, beta=2.0, balsara=True, conductivity=0.0, u=None,
                  neighbours=None, active=None, balsara_prev=None, gather_rows=None,
-                 active_rows=None, rows_read=None):
+                 active_rows=None, rows_read=None, grav_z=None):
     """Hydrodynamic accelerations and du/dt (see module docstring).
 
     Returns ``(acc (N,3), dudt (N,), vsig (N,), divv (N,), curlv (N,))``.
@@ -585,6 +626,10 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     active subsets): the indices of every particle the pair loops read (the active ones and
     every entry of their rows). Only these particles' packed inputs are prepared (the rest
     of the N rows are never read); the results are the same.
+
+    ``grav_z`` (length N): the coefficients Z of the adaptive-softening term
+    (``gravity.softening_grad_h``, Price & Monaghan 2007), added to the accelerations over
+    the same rows, -sum_j m_j (Z_i F_ij(H_i) + Z_j F_ij(H_j)) e_ij; du/dt is unchanged.
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     vel = np.ascontiguousarray(vel, dtype=np.float64)
@@ -706,6 +751,13 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
         _forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u,
                 offs, nbr, int(ndim), int(kid), boxa, int(visc_form), float(beta), cond, acc,
                 dudt, vsig)
+    if grav_z is not None:   # the adaptive-softening term (momentum only)
+        if not packed:
+            eoffs, enbr = np.zeros(targets.shape[0] + 1, dtype=np.int64), none64
+        fac_all = kernel_norm(int(ndim), int(kid)) * invh ** (int(ndim) + 1)
+        with one_thread(targets.shape[0] < 256):
+            _softening_term(targets, offs, nbr, eoffs, enbr, pos, invh, fac_all, mass,
+                            _arr(grav_z, n, "grav_z"), int(ndim), int(kid), boxa, acc)
     if act is not None:
         inactive = np.ones(n, dtype=np.bool_)
         inactive[act] = False
