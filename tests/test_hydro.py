@@ -303,10 +303,10 @@ def test_packed_pair_loop_equals_the_generic_one(ndim, box, nn, kid):
         if packed:
             pk = H._pack(pos, vel, invh, fac, cs, A, B, mass, alpha, fbal)
             H._forces_packed(targets, pk, offs, nbr, np.zeros(n + 1, dtype=np.int64),
-                             np.zeros(0, dtype=np.int64), ndim, kid, box, 2.0, acc, dudt, vsig, 16)
+                             np.zeros(0, dtype=np.int64), ndim, kid, box, 2.0, acc, dudt, vsig, 16, np.zeros(0), False)
             a1, d1, v1 = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
             H._forces_packed(targets, pk, offs, nbr, np.zeros(n + 1, dtype=np.int64),
-                             np.zeros(0, dtype=np.int64), ndim, kid, box, 2.0, a1, d1, v1, 1)
+                             np.zeros(0, dtype=np.int64), ndim, kid, box, 2.0, a1, d1, v1, 1, np.zeros(0), False)
             assert np.array_equal(a1, acc) and np.array_equal(d1, dudt) and np.array_equal(v1, vsig)
         else:
             H._forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, om, A, B, alpha, fbal, u,

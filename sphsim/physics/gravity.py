@@ -1081,22 +1081,40 @@ def softening_grad_h(targets, offs, nbr, pos, mass, h, rho, omega, eps, floor, n
     return z
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _eps_change_energy(xidx, pos, mass, eps0, eps1, spos, smass, seps):
     """Potential-energy change (G = 1) when the softenings of the particles xidx change from
     eps0 to eps1 (the others keep theirs: eps1 = eps0 there), pair softening max(eps_i,
     eps_j): sum over the pairs with at least one end in xidx, each once, and the pairs with
     the sinks. Only pairs whose softening changed and that lie within 2.8 times it
-    contribute. Fixed summation order."""
+    contribute. Per-particle sums in parallel, added in a fixed order."""
     n = pos.shape[0]
     inx = np.zeros(n, dtype=np.bool_)
-    for a in range(xidx.shape[0]):
-        inx[xidx[a]] = True
-    tot = 0.0
+    # a pair (i, j) changes only if eps_j < max(eps0_i, eps1_i), so within 2.8 times that:
+    # the candidates j lie in the box of xidx grown by the largest such range
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    rmax = 0.0
     for a in range(xidx.shape[0]):
         i = xidx[a]
+        inx[i] = True
+        rmax = max(rmax, H_FACTOR * max(eps0[i], eps1[i]))
+        for d in range(3):
+            lo[d] = min(lo[d], pos[i, d])
+            hi[d] = max(hi[d], pos[i, d])
+    cand = np.empty(n, dtype=np.int64)
+    nc = 0
+    for j in range(n):
+        if (pos[j, 0] >= lo[0] - rmax and pos[j, 0] <= hi[0] + rmax and pos[j, 1] >= lo[1] - rmax
+                and pos[j, 1] <= hi[1] + rmax and pos[j, 2] >= lo[2] - rmax and pos[j, 2] <= hi[2] + rmax):
+            cand[nc] = j
+            nc += 1
+    part = np.zeros(xidx.shape[0])
+    for a in prange(xidx.shape[0]):
+        i = xidx[a]
         s = 0.0
-        for j in range(n):
+        for c in range(nc):
+            j = cand[c]
             if j == i or (inx[j] and j < i):   # a pair inside xidx: once, from its larger index
                 continue
             e0 = max(eps0[i], eps0[j])
@@ -1121,7 +1139,10 @@ def _eps_change_energy(xidx, pos, mass, eps0, eps1, spos, smass, seps):
             dz = spos[k, 2] - pos[i, 2]
             r2 = dx * dx + dy * dy + dz * dz
             s += smass[k] * (_pair(r2, H_FACTOR * e1)[1] - _pair(r2, H_FACTOR * e0)[1])
-        tot += mass[i] * s
+        part[a] = mass[i] * s
+    tot = 0.0
+    for a in range(xidx.shape[0]):   # in a fixed order: the same sum on any thread count
+        tot += part[a]
     return tot
 
 

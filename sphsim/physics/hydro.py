@@ -286,7 +286,7 @@ def _pack_row(pk, nbr, k0, n, o, cols, w, jj):
 
 @njit(cache=True, inline="always")
 def _force_terms(w, t, k, xi, yi, zi, vxi, vyi, vzi, ihi, faci, ci, Ai, Bi, ali, fbi, beta,
-                 ndim, kid, per, box):
+                 ndim, kid, per, box, soft, zsi, zw):
     """Pair k of ``_forces_packed`` (neighbour columns w[:, k]) into t[:, k]: the terms of
     a_x, a_y, a_z, du/dt and the pair's signal velocity (times the 0/1 pair factor)."""
     dx = xi - w[0, k]
@@ -319,6 +319,8 @@ def _force_terms(w, t, k, xi, yi, zi, vxi, vyi, vzi, ihi, faci, ci, Ai, Bi, ali,
     ti = Ai + qf * Bi
     tj = w[9, k] + qf * w[10, k]
     g = -mj * (ti * Fi + tj * Fj)
+    if soft:   # the adaptive-softening term (gravity.softening_grad_h): momentum only
+        g = g - mj * (zsi * Fi + zw[k] * Fj)
     t[3, k] = mj * ti * Fi * wij
     t[0, k] = g * ex
     t[1, k] = g * ey
@@ -366,7 +368,7 @@ def _divcurl_terms(w, t, fl, jj, h, k, i, xi, yi, zi, vxi, vyi, vzi, ih, fi, ndi
 
 @njit(parallel=True, cache=True)
 def _forces_packed(targets, pk, offs, nbr, eoffs, enbr, ndim, kid, box, beta, acc, dudt, vsig,
-                   nch):
+                   nch, Z, soft):
     """``_forces`` for the signal-velocity viscosity without conductivity (the default
     scheme) on packed rows: the same arithmetic per pair as ``_forces``; the sums are
     added in the fixed lanes of ``density._lane_sum`` (results equal to round-off, and
@@ -378,7 +380,9 @@ def _forces_packed(targets, pk, offs, nbr, eoffs, enbr, ndim, kid, box, beta, ac
     (structure of arrays), the pair terms are computed for all of them without branches
     (the w < 0 and q tests are unpredictable; 0/1 factors select the same values as the
     branches of ``_forces``, pairs at r = 0, the particle itself included, are multiplied
-    by 0), and the terms are summed.  About 2-3x faster per pair than one scalar pass."""
+    by 0), and the terms are summed.  About 2-3x faster per pair than one scalar pass.
+    With ``soft`` the adaptive-softening term -m_j (Z_i F_i + Z_j F_j) e_ij joins the
+    accelerations (``Z``: length N; unread otherwise)."""
     per = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
     nt = targets.shape[0]
     nch = max(min(nch, nt), 1)
@@ -387,6 +391,7 @@ def _forces_packed(targets, pk, offs, nbr, eoffs, enbr, ndim, kid, box, beta, ac
         w = np.empty((14, L))
         t = np.empty((5, L))
         jj = np.empty(L, dtype=np.int64)
+        zw = np.empty(L if soft else 0)
         for a in range(a0, a1):
             i = targets[a]
             xi = pk[i, 0]
@@ -407,14 +412,19 @@ def _forces_packed(targets, pk, offs, nbr, eoffs, enbr, ndim, kid, box, beta, ac
             na = n1 + n2
             _pack_row(pk, nbr, offs[a], n1, 0, 14, w, jj)
             _pack_row(pk, enbr, eoffs[a], n2, n1, 14, w, jj)
+            zsi = 0.0
+            if soft:
+                zsi = Z[i]
+                for k in range(na):
+                    zw[k] = Z[jj[k]]
             if kid == 0 and not per:   # constants folded: the loop vectorises
                 for k in range(na):
                     _force_terms(w, t, k, xi, yi, zi, vxi, vyi, vzi, ihi, faci, ci, Ai, Bi, ali,
-                                 fbi, beta, 3, 0, False, box)
+                                 fbi, beta, 3, 0, False, box, soft, zsi, zw)
             else:
                 for k in range(na):
                     _force_terms(w, t, k, xi, yi, zi, vxi, vyi, vzi, ihi, faci, ci, Ai, Bi, ali,
-                                 fbi, beta, ndim, kid, per, box)
+                                 fbi, beta, ndim, kid, per, box, soft, zsi, zw)
             vs = ci
             for k in range(na):
                 vs = max(vs, t[4, k])
@@ -708,6 +718,7 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
     nflag = np.zeros(n if gather_rows is not None else 0, dtype=np.int64)
     none8 = np.empty(0, dtype=np.uint8)
     none64 = np.empty(0, dtype=np.int64)
+    none_f = np.empty(0)
 
     def divcurl(tg, o, nb, fl=none8, nf=none64):
         if packed:
@@ -745,15 +756,15 @@ def hydro_forces(tree, pos, vel, mass, h, rho, P, cs, omega, alpha, ndim, kid, b
             eoffs, enbr = aeoffs, aenbr
         else:
             eoffs, enbr = np.zeros(targets.shape[0] + 1, dtype=np.int64), none64
+        zs = none_f if grav_z is None else _arr(grav_z, n, "grav_z")
         _forces_packed(targets, pk, offs, nbr, eoffs, enbr, int(ndim), int(kid), boxa, float(beta),
-                       acc, dudt, vsig, n_chunks())
+                       acc, dudt, vsig, n_chunks(), zs, grav_z is not None)
     else:
         _forces(targets, pos, vel, mass, h, invh, fac, rho, P, cs, omega, A, B, alpha, fbal, u,
                 offs, nbr, int(ndim), int(kid), boxa, int(visc_form), float(beta), cond, acc,
                 dudt, vsig)
-    if grav_z is not None:   # the adaptive-softening term (momentum only)
-        if not packed:
-            eoffs, enbr = np.zeros(targets.shape[0] + 1, dtype=np.int64), none64
+    if grav_z is not None and not packed:   # the adaptive-softening term (momentum only)
+        eoffs, enbr = np.zeros(targets.shape[0] + 1, dtype=np.int64), none64
         fac_all = kernel_norm(int(ndim), int(kid)) * invh ** (int(ndim) + 1)
         with one_thread(targets.shape[0] < 256):
             _softening_term(targets, offs, nbr, eoffs, enbr, pos, invh, fac_all, mass,
