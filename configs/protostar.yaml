@@ -52,7 +52,7 @@ physics:
 integrator:
   courant: 0.3                   # dt <= 0.3 h / v_signal
   eta_accel: 0.05                # dt <= sqrt(0.05 h / |a|)
-  timesteps: individual          # power-of-two block steps: 2.7x fewer updates than global (docs/performance.md)
+  timesteps: individual          # power-of-two block steps: 2.8x fewer updates than global (docs/performance.md)
 time:
   t_end: 12000.0                 # ~ 2.1 t_ff [yr]: collapse, sink, disk assembled
 output:

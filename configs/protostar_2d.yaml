@@ -1,6 +1,7 @@
 # 2D protostar (the seed's quadtree view): a rotating 1 Msun gas disc of radius 1000 au
 # collapses in its plane; measured (docs/scenarios.md): the collapsing ring fragments into
-# several sinks (4 by 8000 yr, 0.57 Msun, bound pairs) rather than one protostar + disk.
+# several sinks (5 by 8000 yr, 0.68 Msun, bound pairs, measured before the adaptive-softening
+# term of 2026-12-15) rather than one protostar + disk.
 # In 2D "density" is surface density [msun/au^2]; Sigma0 = M / (pi R^2) = 3.2e-7 msun/au^2.
 # c_s from alpha_therm with the 2D E_grav (direct pair sum of the particles, 3D gravity law):
 # |E_grav| = 0.0329 msun au^2/yr^2 -> c_s = sqrt((2/3) alpha |E_grav| / M) = 0.0740 au/yr.
