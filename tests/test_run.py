@@ -489,3 +489,44 @@ def test_diagnostics_write_errors_name_the_file(tmp_path):
         with pytest.raises(OSError) as e:
             call()
         assert e.value.filename == str(tmp_path / "diagnostics.csv") and e.value.errno == errno.ENOSPC
+
+
+def test_a_run_from_before_the_softening_term_resumes_without_it(tmp_path, cli):
+    """A run with adaptive softening made before its force term existed (config.yaml without
+    physics.gravity.softening_correction, checkpoints without the zsoft array) resumes with
+    the legacy value (no term), says so, and ends bitwise on the uninterrupted such run."""
+    import h5py
+    import yaml
+    cfg = write_yaml(tmp_path / "s.yaml", """
+scenario: uniform_sphere
+units: code
+initial_conditions: {n_particles: 500, seed: 2, internal_energy: 0.02, placement: close_packed}
+physics:
+  gravity: {softening: 0.005, adaptive_softening: true}
+  eos: {type: isothermal, cs: 0.12}
+time: {t_end: 0.3}
+output: {snapshot_dt: 0.1}
+""")
+    base = ["--quiet", "--set", "physics.gravity.softening_correction=false"]
+    ref, out = str(tmp_path / "ref"), str(tmp_path / "run")
+    assert cli("run", cfg, "--out", ref, *base).returncode == 0
+    r = cli("run", cfg, "--out", out, *base, "--max-steps", "6")
+    assert r.returncode == 0, r.stderr
+    path = os.path.join(out, "config.yaml")
+    old = yaml.safe_load(open(path))
+    del old["physics"]["gravity"]["softening_correction"]
+    yaml.safe_dump(old, open(path, "w"))
+    for ck in glob.glob(os.path.join(out, "checkpoints", "*.hdf5")):
+        with h5py.File(ck, "a") as f:
+            del f["gas"]["zsoft"]
+    r = cli("run", cfg, "--out", out, "--quiet", "--resume")
+    assert r.returncode == 0, r.stderr
+    assert "predates physics.gravity.softening_correction" in open(os.path.join(out, "log.txt")).read()
+    assert yaml.safe_load(open(path))["physics"]["gravity"]["softening_correction"] is False
+    assert snapshots_equal(ref, out) == 4
+    # the term changes this run: with it the trajectory differs
+    on = str(tmp_path / "on")
+    assert cli("run", cfg, "--out", on, "--quiet").returncode == 0
+    with h5py.File(os.path.join(ref, "snapshots", "snapshot_0003.hdf5")) as a, \
+            h5py.File(os.path.join(on, "snapshots", "snapshot_0003.hdf5")) as b:
+        assert not np.array_equal(a["PartType0/Coordinates"][...], b["PartType0/Coordinates"][...])
