@@ -658,10 +658,37 @@ def test_aspect_option_and_elongated_3d_data(tmp_path):
     cam = make_camera("com")
     cam.setup(read_snapshot(str(tube / "snapshot_0000.hdf5")))
     assert 0.25 <= cam.aspect < 0.35
-    r = runner.invoke(app, ["render", str(tube), "--resolution", "64", "--aspect", "0.5"])
+    r = runner.invoke(app, ["render", str(tube), "--resolution", "64", "--aspect", "0.5", "--data"])
     assert r.exit_code == 0, r.output
     import imageio.v3 as iio
-    assert iio.imread(str(tube / "frames" / "frame_0000.png")).shape[0] == 32
+    assert np.load(str(tube / "frames" / "frame_0000.npz"))["image"].shape == (32, 64)
+    # a map under 128 rows gets a band below it for the labels (the frame is 128 rows)
+    assert iio.imread(str(tube / "frames" / "frame_0000.png")).shape[0] == 128
+
+
+@pytest.mark.parametrize("res", [64, 400])
+def test_small_and_flat_frames_keep_time_scale_and_colour_bar_labels(tmp_path, monkeypatch, res):
+    """Frames with fewer than 128 rows of map (small, or flat as a Sod tube at 400 x 100)
+    still carry the time label, the scale bar's length and the colour-bar label (they had
+    been dropped), in a band below the map."""
+    import matplotlib.figure
+    pos, m, rho, H = lattice(40, 4, 4, 0.05, 1.0)
+    tube = tmp_path / "tube"
+    tube.mkdir()
+    write(str(tube / "snapshot_0000.hdf5"), make_gas(pos, m, rho, H))
+    texts = []
+    orig = matplotlib.figure.Figure.savefig
+
+    def spy(fig, *a, **k):
+        texts.extend(t.get_text() for t in fig.texts)
+        texts.extend(ax.get_ylabel() for ax in fig.axes)
+        return orig(fig, *a, **k)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    r = runner.invoke(app, ["render", str(tube), "--resolution", str(res), "--aspect", "0.25"])
+    assert r.exit_code == 0, r.output
+    assert any(t.startswith("t = ") and "bar: " in t for t in texts), texts
+    assert any("density" in t for t in texts), texts
 
 
 @pytest.mark.parametrize("aspect,res", [(0.5625, 256), (1.0, 128), (2.0, 256), (1.0, 2048), (3.0, 300), (0.2, 500)])

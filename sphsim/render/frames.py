@@ -469,9 +469,12 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
         cbar_px = int(cbar_px * 1.3)   # room for the longer "4.8 x 10^-7" tick labels
     W = nx + cbar_px
     W += W % 2
-    H = ny + (ny % 2)
+    small = ny < 128   # too few rows for text in the map: the labels go in a band below it
+    H = max(ny, 128) if small else ny
+    H += H % 2
+    band = H - ny      # (rows of the band; 0 for frames of 128 rows or more)
     fig = plt.figure(figsize=(W / dpi, H / dpi), dpi=dpi, facecolor="black")
-    ax = fig.add_axes([0, 0, nx / W, ny / H])
+    ax = fig.add_axes([0, band / H, nx / W, ny / H])
     vmin, vmax = limits
     shown = img * factor
     cmap = get_cmap(opts.cmap, opts.mode)
@@ -492,7 +495,6 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     fs = max(8.0, ny / 45.0)
     if opts.axes:
         _draw_axes(ax, opts, view, snap.units, ny, nx, fs_time=fs, dpi=dpi)
-    small = ny < 128   # too few pixels for text: the map, the scale bar and the colour bar only
     from matplotlib import patheffects
     halo = [patheffects.withStroke(linewidth=max(2.0, fs / 4), foreground="black")]
     # sinks
@@ -530,6 +532,10 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     if not small and not opts.axes:
         ax.text(x0 + 0.5 * L, y0 + 0.015 * (extent[3] - extent[2]), lab, color="white", fontsize=fs,
                 ha="center", va="bottom", zorder=7, path_effects=halo)
+    if small:   # the time label and the scale bar's length in the band below the map
+        line = time_label(snap.time, snap.units) + ("" if opts.axes else f"   bar: {lab}")
+        fs_b = min(10.0, 0.4 * band * 72.0 / dpi, 0.95 * nx / max(1, len(line)) / (0.6 * dpi / 72.0))
+        fig.text(0.01, 0.5 * band / H, line, color="white", fontsize=fs_b, ha="left", va="center")
     # colour bar
     left = 0.12 if second is None else 0.47   # room for the second scale's labels
     cax = fig.add_axes([(nx + left * cbar_px) / W, 0.08, 0.12 * cbar_px / W * (1 if second is None else 0.75),
@@ -539,8 +545,7 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
     if second is not None:
         f2, label2 = second
         sec = cb.ax.secondary_yaxis("left", functions=(lambda x, f=f2: x * f, lambda x, f=f2: x / f))
-        if not small:
-            sec.set_ylabel(label2, color="white", fontsize=_fit(label2, fs, 0.84 * H))
+        sec.set_ylabel(label2, color="white", fontsize=_fit(label2, fs, 0.84 * H))
         sec.tick_params(colors="white", labelsize=fs * 0.85)
         axes.append(sec.yaxis)
     if opts.log and vmin > 0 and vmax / vmin < 4.0:
@@ -560,8 +565,7 @@ def draw_frame(path: str, img, extent, snap, view: View, opts: RenderOptions, li
             a.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
             a.set_major_formatter(FuncFormatter(_tick_label))
             a.set_minor_formatter(NullFormatter())
-    if not small:
-        cb.set_label(label, color="white", fontsize=_fit(label, fs, 0.84 * H))
+    cb.set_label(label, color="white", fontsize=_fit(label, fs, 0.84 * H))
     cb.ax.tick_params(colors="white", labelsize=fs * 0.85)
     cb.outline.set_edgecolor("white")
     tmp = path + ".tmp.png"
