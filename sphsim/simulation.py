@@ -28,7 +28,7 @@ from sphsim.io import checkpoint as ckpt
 from sphsim.io.diagnostics import DiagnosticsWriter, conserved
 from sphsim.io.snapshot import SnapshotError, write_snapshot
 from sphsim.physics.parallel import SMALL_SUBSTEP, one_thread
-from sphsim.physics.sinks import near_removed, removed_density
+from sphsim.physics.sinks import near_removed, removed_density, survivor_densities
 from sphsim.state import ParticleState, SinkState
 from sphsim.units import make_units
 
@@ -1024,7 +1024,6 @@ class Simulation:
         adapt = F.gravity and bool(F.gcfg["adaptive_softening"])
         if adapt:
             eps0 = F.softening(gas)
-            h_new = gas.h.copy()
         if sel.size:
             m = np.zeros(gas.n, dtype=np.bool_)
             m[sel] = True
@@ -1035,23 +1034,39 @@ class Simulation:
             # the re-evaluated ones: their actual new density and thermal energy
             self.e_sinks += float(np.sum(gas.mass[sel] * (w0[sel] - F.thermal_specific(gas)[sel])))
             aff = aff[~m[aff]]
-            if adapt:
-                h_new[sel] = gas.h[sel]
         if aff.size:
-            w1 = F.thermal_specific_at(np.maximum(gas.rho[aff] - drho[aff], 1e-300), gas.u[aff])
-            self.e_sinks += float(np.sum(gas.mass[aff] * (w0[aff] - w1)))
+            # the survivors whose sums held the removed gas (and were not evaluated again):
+            # their H and rho solved at these positions with and without it
+            # (``sinks.survivor_densities``), as the evaluation after a synchronised event
+            # measures them; the thermal energy they lose goes to e_sinks
+            from sphsim.physics.kernels import eta_for
+            per = [b for b in self.box if b > 0]
+            hw, rw, hx, rx, ok = survivor_densities(
+                g.pos, g.mass, g.h, gone, np.ascontiguousarray(keep[aff], dtype=np.int64),
+                eta_for(float(F.hcfg["n_neighbours"]), self.ndim, F.kid) ** self.ndim, self.ndim, F.kid,
+                np.asarray(self.box, dtype=np.float64), float(F.hcfg["h_tolerance"]),
+                0.5 * min(per) if per else np.inf, 1.6)
+            w_w = F.thermal_specific_at(np.where(ok, rw, 1.0), gas.u[aff])
+            w_x = F.thermal_specific_at(np.where(ok, rx, 1.0), gas.u[aff])
+            # (where a root lay beyond the candidates: the removed share at fixed H)
+            w_f = F.thermal_specific_at(np.maximum(gas.rho[aff] - drho[aff], 1e-300), gas.u[aff])
+            self.e_sinks += float(np.sum(gas.mass[aff] * np.where(ok, w_w - w_x, w0[aff] - w_f)))
         if adapt:
-            # adaptive softening: the survivors' H grows with the gas gone, and their
-            # softening with it. Global steps book that in the evaluation after the event;
-            # here H is re-solved only at each survivor's next force time, so its change is
-            # estimated now, by one Newton step of the density solve from the fixed-H loss
-            # (H' = H (1 + d rho / (ndim Omega rho))), and its potential energy booked
+            # adaptive softening: the survivors' softening grows with their H as the gas
+            # leaves their kernels; its potential energy goes to e_sinks too (global steps
+            # measure it in the evaluation after the event)
+            eps1 = eps0.copy()
             if aff.size:
-                r = gas.rho[aff]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    grow = np.where(r > 0.0, drho[aff] / (self.ndim * gas.omega[aff] * r), 0.0)
-                h_new[aff] = gas.h[aff] * (1.0 + np.clip(grow, 0.0, 1.0))
-            eps1 = np.maximum(float(F.gcfg["softening"]), h_new / 2.8)
+                fl = float(F.gcfg["softening"])
+                eps0[aff[ok]] = np.maximum(fl, hw[ok] / 2.8)
+                eps1[aff[ok]] = np.maximum(fl, hx[ok] / 2.8)
+                bad = aff[~ok]   # first-order estimate: one Newton step of the density solve
+                if bad.size:
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        grow = np.where(gas.rho[bad] > 0.0, drho[bad] / (self.ndim * gas.omega[bad] * gas.rho[bad]), 0.0)
+                    eps1[bad] = np.maximum(fl, gas.h[bad] * (1.0 + np.clip(grow, 0.0, 1.0)) / 2.8)
+            if sel.size:
+                eps1[sel] = np.maximum(float(F.gcfg["softening"]), gas.h[sel] / 2.8)
             x = np.flatnonzero(eps1 != eps0)
             if x.size:
                 from sphsim.physics.gravity import softening_change_energy

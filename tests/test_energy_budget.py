@@ -115,11 +115,13 @@ def test_cold_collapse_onto_a_sink_closes_its_energy_budget(tmp_path, ts, subste
     """An isothermal cloud collapses and is accreted by one sink. The total energy is far from
     conserved (energy_error ~ 1: accretion takes out the binding energy of the gas inside
     the accretion sphere, the shocked gas radiates), but e_tot + e_sinks + e_radiated is,
-    to the integration error: measured at N = 600 1.33% (global steps), 3.70% (individual
-    steps) and 1.74% (individual steps with physics.sinks.substep_forces, which brings the
+    to the integration error: measured at N = 600 1.33% (global steps), 3.34% (individual
+    steps) and 1.82% (individual steps with physics.sinks.substep_forces, which brings the
     forces up to date after accretion between synchronisation points). The bookkeeping of
-    the neighbours' lost density between synchronisation points (``sinks.removed_density``)
-    matters: without any of it the individual-step budget was off by 5.1%."""
+    the neighbours' lost density between synchronisation points (``sinks.survivor_densities``:
+    their density solved with and without the removed gas; 3.70% / 1.74% with the removed
+    share at fixed H before) matters: without any of it the individual-step budget was off
+    by 5.1%."""
     sim, d = _cold_run(tmp_path, 600, ts, substep_forces)
     assert sim.sinks.n == 1 and sim.gas.n < 60
     assert d["energy_error"][-1] > 0.5
@@ -188,3 +190,62 @@ output: {snapshot_dt: 0.01}
     du = float(np.sum(sim.gas.mass * sim.gas.u)) - e_u0   # < 0: heat becomes motion
     assert abs(du) > 0.1
     assert abs(sim.e_radiated - du) < 1e-12 * abs(du)
+
+
+def test_softening_change_energy_is_the_direct_sum_difference():
+    """gravity.softening_change_energy (the budget's booking of the survivors' softening
+    growth after substep accretion) equals E_pot(eps1) - E_pot(eps0) by two full direct sums
+    with the sinks (pair softening max(eps_i, eps_j)); measured agreement 5e-13."""
+    from sphsim.physics.gravity import softening_change_energy
+    rng = np.random.default_rng(1)
+    n = 400
+    for _ in range(3):
+        pos = rng.normal(size=(n, 3))
+        m = rng.uniform(0.5, 1.5, n) / n
+        eps0 = rng.uniform(0.05, 0.3, n)
+        eps1 = eps0.copy()
+        x = np.sort(rng.choice(n, 40, replace=False))
+        eps1[x] *= rng.uniform(0.8, 1.5, 40)
+        spos, sm, se = rng.normal(size=(2, 3)), np.array([0.3, 0.2]), np.array([0.1, 0.2])
+        P, M = np.vstack([pos, spos]), np.r_[m, sm]
+
+        def epot(e):
+            return 0.5 * np.sum(M * gravity_direct(P, M, np.r_[e, se], 1.0)[1])
+
+        ref = epot(eps1) - epot(eps0)
+        assert abs(softening_change_energy(x, pos, m, eps0, eps1, spos, sm, se, 1.0) - ref) < 1e-9 * abs(ref)
+
+
+def test_survivor_densities_are_the_density_solves_with_and_without_the_removed_gas():
+    """sinks.survivor_densities: H and rho of the survivors near removed gas equal those of
+    the full density solve (tree gather) with all particles and with the removed ones
+    taken out, at the same positions, to the solver's tolerance."""
+    from sphsim.physics import density as D
+    from sphsim.physics import tree as T
+    from sphsim.physics.kernels import eta_for
+    from sphsim.physics.sinks import removed_density, survivor_densities
+    rng = np.random.default_rng(5)
+    n = 1500
+    pos = rng.normal(size=(n, 3)) * np.where(rng.uniform(size=(n, 1)) < 0.3, 0.3, 1.0)
+    m = np.full(n, 1.0 / n)
+    tol = 1e-10
+
+    def solve(p, mm):
+        tr = T.build_tree(p, mm, 3, leaf_size=16)
+        return D.compute_density(tr, p, mm, np.zeros(p.shape[0]), 3, 0, 50.0, None, tol=tol)[:2]
+
+    h, rho = solve(pos, m)
+    gone = np.zeros(n, dtype=np.bool_)
+    gone[np.argsort(np.sum(pos ** 2, axis=1))[:12]] = True        # the 12 innermost particles leave
+    keep = np.flatnonzero(~gone)
+    h2, rho2 = solve(pos[keep], m[keep])
+    aff = np.flatnonzero(removed_density(pos[keep], h[keep], pos[gone], m[gone], np.zeros(3), 3, 0) > 0)
+    assert aff.size > 50
+    hw, rw, hx, rx, ok = survivor_densities(pos, m, h, gone, keep[aff], eta_for(50.0, 3, 0) ** 3, 3, 0,
+                                            np.zeros(3), tol, np.inf, 1.6)
+    assert ok.all()
+    np.testing.assert_allclose(hw, h[keep[aff]], rtol=1e-8)
+    np.testing.assert_allclose(rw, rho[keep[aff]], rtol=1e-8)
+    np.testing.assert_allclose(hx, h2[aff], rtol=1e-8)
+    np.testing.assert_allclose(rx, rho2[aff], rtol=1e-8)
+    assert np.all(hx > hw) and np.all(rx < rw)

@@ -65,7 +65,7 @@ import numba
 from numba import njit, prange, get_num_threads
 
 from .parallel import SMALL_ELEMENTWISE, one_thread
-from .tree import Tree, build_tree, check_finite, node_max, _gather
+from .tree import Tree, build_tree, check_finite, node_max, _gather, grid_range, local_grid
 
 # the only fast-math flag used: fused multiply-add contraction (fewer roundings, ~7% faster
 # on the gravity sums; no reassociation, so the summation order and the bitwise
@@ -1102,33 +1102,49 @@ def _eps_change_energy(xidx, pos, mass, eps0, eps1, spos, smass, seps):
         for d in range(3):
             lo[d] = min(lo[d], pos[i, d])
             hi[d] = max(hi[d], pos[i, d])
+    for d in range(3):
+        lo[d] -= rmax
+        hi[d] += rmax
     cand = np.empty(n, dtype=np.int64)
     nc = 0
     for j in range(n):
-        if (pos[j, 0] >= lo[0] - rmax and pos[j, 0] <= hi[0] + rmax and pos[j, 1] >= lo[1] - rmax
-                and pos[j, 1] <= hi[1] + rmax and pos[j, 2] >= lo[2] - rmax and pos[j, 2] <= hi[2] + rmax):
+        if (pos[j, 0] >= lo[0] and pos[j, 0] <= hi[0] and pos[j, 1] >= lo[1]
+                and pos[j, 1] <= hi[1] and pos[j, 2] >= lo[2] and pos[j, 2] <= hi[2]):
             cand[nc] = j
             nc += 1
+    start, items, dims, side = local_grid(pos, cand[:nc], lo, hi, rmax)
     part = np.zeros(xidx.shape[0])
     for a in prange(xidx.shape[0]):
         i = xidx[a]
         s = 0.0
-        for c in range(nc):
-            j = cand[c]
-            if j == i or (inx[j] and j < i):   # a pair inside xidx: once, from its larger index
-                continue
-            e0 = max(eps0[i], eps0[j])
-            e1 = max(eps1[i], eps1[j])
-            if e0 == e1:
-                continue
-            dx = pos[j, 0] - pos[i, 0]
-            dy = pos[j, 1] - pos[i, 1]
-            dz = pos[j, 2] - pos[i, 2]
-            r2 = dx * dx + dy * dy + dz * dz
-            hm = H_FACTOR * max(e0, e1)
-            if r2 >= hm * hm:
-                continue
-            s += mass[j] * (_pair(r2, H_FACTOR * e1)[1] - _pair(r2, H_FACTOR * e0)[1])
+        ri = H_FACTOR * max(eps0[i], eps1[i])
+        x0, x1 = grid_range(pos[i, 0], ri, lo, dims, side, 0)
+        y0, y1 = grid_range(pos[i, 1], ri, lo, dims, side, 1)
+        z0, z1 = grid_range(pos[i, 2], ri, lo, dims, side, 2)
+        for cx in range(x0, x1 + 1):
+            for cy in range(y0, y1 + 1):
+                for cz in range(z0, z1 + 1):
+                    cc = (cx * dims[1] + cy) * dims[2] + cz
+                    for p in range(start[cc], start[cc + 1]):
+                        j = items[p]
+                        if j == i:
+                            continue
+                        if inx[j]:   # a pair inside xidx: once, from the end with the larger reach
+                            rj = H_FACTOR * max(eps0[j], eps1[j])
+                            if rj > ri or (rj == ri and j < i):
+                                continue
+                        e0 = max(eps0[i], eps0[j])
+                        e1 = max(eps1[i], eps1[j])
+                        if e0 == e1:
+                            continue
+                        dx = pos[j, 0] - pos[i, 0]
+                        dy = pos[j, 1] - pos[i, 1]
+                        dz = pos[j, 2] - pos[i, 2]
+                        r2 = dx * dx + dy * dy + dz * dz
+                        hm = H_FACTOR * max(e0, e1)
+                        if r2 >= hm * hm:
+                            continue
+                        s += mass[j] * (_pair(r2, H_FACTOR * e1)[1] - _pair(r2, H_FACTOR * e0)[1])
         for k in range(spos.shape[0]):
             e0 = max(eps0[i], seps[k])
             e1 = max(eps1[i], seps[k])

@@ -67,9 +67,10 @@ import numpy as np
 from numba import njit, prange
 
 from .gravity import H_FACTOR, _pair
+from .density import ST_DONE, _solve_one
 from .kernels import kernel_norm, kernel_shape
 from .parallel import SMALL_ELEMENTWISE, one_thread
-from .tree import _box_dist2
+from .tree import _box_dist2, grid_range, local_grid
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -537,6 +538,101 @@ def removed_density(pos, h, rpos, rmass, box, ndim, kid):
         if s > 0.0:
             out[i] = c * s / H ** ndim
     return out
+
+
+@njit(cache=True, parallel=True)
+def survivor_densities(pos, mass, h, gone, idx, etad, ndim, kid, box, tol, hmax, search):
+    """H and rho of the particles ``idx`` (into ``pos``) solved at these positions twice: with
+    every particle in their sums, and without the particles flagged ``gone`` (a sink event
+    between synchronisation points). Candidates within ``search`` H_i (minimum image where
+    box > 0; a local grid of the particles near ``idx`` otherwise), each solve as ``density``
+    solves (``_solve_one``, from H_i). Returns ``(H_with, rho_with, H_without, rho_without,
+    ok)``; ok is False where a root lay beyond the candidate radius. For the few survivors
+    whose sums held removed gas."""
+    n = pos.shape[0]
+    k = idx.shape[0]
+    hw = np.zeros(k)
+    rw = np.zeros(k)
+    hx = np.zeros(k)
+    rx = np.zeros(k)
+    ok = np.ones(k, dtype=np.bool_)
+    per = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
+    # the particles within reach of any query, binned (or all of them in a periodic box)
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    rmax = 0.0
+    for a in range(k):
+        i = idx[a]
+        rmax = max(rmax, search * h[i])
+        for d in range(3):
+            lo[d] = min(lo[d], pos[i, d])
+            hi[d] = max(hi[d], pos[i, d])
+    for d in range(3):
+        lo[d] -= rmax
+        hi[d] += rmax
+    cand = np.empty(n, dtype=np.int64)
+    nc = 0
+    for j in range(n):
+        if per or (pos[j, 0] >= lo[0] and pos[j, 0] <= hi[0] and pos[j, 1] >= lo[1]
+                   and pos[j, 1] <= hi[1] and pos[j, 2] >= lo[2] and pos[j, 2] <= hi[2]):
+            cand[nc] = j
+            nc += 1
+    cand = cand[:nc]
+    if per:
+        start = np.array([0, nc], dtype=np.int64)
+        items = cand
+        dims = np.ones(3, dtype=np.int64)
+        side = np.inf
+    else:
+        start, items, dims, side = local_grid(pos, cand, lo, hi, rmax)
+    for a in prange(k):
+        i = idx[a]
+        rs = search * h[i]
+        if per:
+            x0, x1, y0, y1, z0, z1 = 0, 0, 0, 0, 0, 0
+        else:
+            x0, x1 = grid_range(pos[i, 0], rs, lo, dims, side, 0)
+            y0, y1 = grid_range(pos[i, 1], rs, lo, dims, side, 1)
+            z0, z1 = grid_range(pos[i, 2], rs, lo, dims, side, 2)
+        m_ = 0   # the cells' particles: room for the candidates
+        for cx in range(x0, x1 + 1):
+            for cy in range(y0, y1 + 1):
+                c0 = (cx * dims[1] + cy) * dims[2]
+                m_ += start[c0 + z1 + 1] - start[c0 + z0]
+        r2a = np.empty(m_)
+        ma = np.empty(m_)
+        r2b = np.empty(m_)
+        mb = np.empty(m_)
+        na = 0
+        nb = 0
+        for cx in range(x0, x1 + 1):
+            for cy in range(y0, y1 + 1):
+                for cz in range(z0, z1 + 1):
+                    c = (cx * dims[1] + cy) * dims[2] + cz
+                    for p in range(start[c], start[c + 1]):
+                        j = items[p]
+                        d2 = _sep2(pos, i, pos, j, box)
+                        if d2 < rs * rs:
+                            r2a[na] = d2
+                            ma[na] = mass[j]
+                            na += 1
+                            if not gone[j]:
+                                r2b[nb] = d2
+                                mb[nb] = mass[j]
+                                nb += 1
+        rb = np.empty(na)
+        tt = np.empty((2, na))
+        H1, r1, _, _, s1 = _solve_one(r2a, ma, na, mass[i], h[i], rs, etad, ndim, kid, tol, 50,
+                                      hmax, True, rb, tt)
+        # (from the first root: the removed share moves it by a few percent)
+        H2, r2, _, _, s2 = _solve_one(r2b, mb, nb, mass[i], H1 if s1 == ST_DONE else h[i], rs, etad,
+                                      ndim, kid, tol, 50, hmax, True, rb, tt)
+        hw[a] = H1
+        rw[a] = r1
+        hx[a] = H2
+        rx[a] = r2
+        ok[a] = s1 == ST_DONE and s2 == ST_DONE
+    return hw, rw, hx, rx, ok
 
 
 # ----------------------------------------------------------------------------- model

@@ -811,6 +811,51 @@ def refit_tree(tree: Tree, pos, mass, hsml=None, half0=None):
 
 
 # ----------------------------------------------------------------------------- queries
+@njit(cache=True)
+def local_grid(pos, cand, lo, hi, cell, max_dims=64):
+    """Bin the particles ``cand`` (positions within [lo, hi]) into a grid of cubes of side
+    >= ``cell`` (at most ``max_dims`` per axis): returns ``(start, items, dims, side)`` with
+    the particles of cell c in items[start[c]:start[c + 1]] (in ``cand`` order), c =
+    (ix * dims[1] + iy) * dims[2] + iz. For neighbour searches of radius <= side among a
+    few hundred particles (``grid_range`` gives the cells to visit)."""
+    dims = np.ones(3, dtype=np.int64)
+    side = cell
+    for d in range(3):
+        side = max(side, (hi[d] - lo[d]) / max_dims)
+    for d in range(3):
+        dims[d] = max(1, int((hi[d] - lo[d]) / side) + 1)
+    nc = cand.shape[0]
+    key = np.empty(nc, dtype=np.int64)
+    for c in range(nc):
+        j = cand[c]
+        k = 0
+        for d in range(3):
+            q = min(max(int((pos[j, d] - lo[d]) / side), 0), dims[d] - 1)
+            k = k * dims[d] + q
+        key[c] = k
+    ncell = dims[0] * dims[1] * dims[2]
+    start = np.zeros(ncell + 1, dtype=np.int64)
+    for c in range(nc):
+        start[key[c] + 1] += 1
+    for k in range(ncell):
+        start[k + 1] += start[k]
+    fill = start[:ncell].copy()
+    items = np.empty(nc, dtype=np.int64)
+    for c in range(nc):
+        items[fill[key[c]]] = cand[c]
+        fill[key[c]] += 1
+    return start, items, dims, side
+
+
+@njit(cache=True, inline="always")
+def grid_range(x, r, lo, dims, side, d):
+    """First and last cell index along axis d of the grid of ``local_grid`` that a sphere of
+    radius r about coordinate x touches."""
+    a = min(max(int((x - r - lo[d]) / side), 0), dims[d] - 1)
+    b = min(max(int((x + r - lo[d]) / side), 0), dims[d] - 1)
+    return a, b
+
+
 @njit(cache=True, inline="always")
 def _box_dist2(q0, q1, q2, bmin, bmax, nd, box):
     """Squared distance from q to the node's bounding box (minimum image where periodic)."""
