@@ -1041,8 +1041,10 @@ class Simulation:
             # measures them; the thermal energy they lose goes to e_sinks
             from sphsim.physics.kernels import eta_for
             per = [b for b in self.box if b > 0]
+            # (the active ones were solved at these positions at this substep)
             hw, rw, hx, rx, ok = survivor_densities(
-                g.pos, g.mass, g.h, gone, np.ascontiguousarray(keep[aff], dtype=np.int64),
+                g.pos, g.mass, g.h, g.rho, np.ascontiguousarray(active[keep[aff]], dtype=np.bool_), gone,
+                np.ascontiguousarray(keep[aff], dtype=np.int64),
                 eta_for(float(F.hcfg["n_neighbours"]), self.ndim, F.kid) ** self.ndim, self.ndim, F.kid,
                 np.asarray(self.box, dtype=np.float64), float(F.hcfg["h_tolerance"]),
                 0.5 * min(per) if per else np.inf, 1.6)

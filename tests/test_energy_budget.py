@@ -241,9 +241,16 @@ def test_survivor_densities_are_the_density_solves_with_and_without_the_removed_
     h2, rho2 = solve(pos[keep], m[keep])
     aff = np.flatnonzero(removed_density(pos[keep], h[keep], pos[gone], m[gone], np.zeros(3), 3, 0) > 0)
     assert aff.size > 50
-    hw, rw, hx, rx, ok = survivor_densities(pos, m, h, gone, keep[aff], eta_for(50.0, 3, 0) ** 3, 3, 0,
+    idx = keep[aff]
+    cur = np.zeros(idx.size, dtype=np.bool_)
+    hw, rw, hx, rx, ok = survivor_densities(pos, m, h, rho, cur, gone, idx, eta_for(50.0, 3, 0) ** 3, 3, 0,
                                             np.zeros(3), tol, np.inf, 1.6)
     assert ok.all()
+    cur[::2] = True   # particles whose h and rho are current: taken as they are
+    hw2, rw2, hx2, rx2, ok2 = survivor_densities(pos, m, h, rho, cur, gone, idx, eta_for(50.0, 3, 0) ** 3, 3, 0,
+                                                 np.zeros(3), tol, np.inf, 1.6)
+    assert ok2.all() and np.array_equal(hw2[cur], h[idx[cur]]) and np.array_equal(rw2[cur], rho[idx[cur]])
+    np.testing.assert_allclose(hx2, hx, rtol=1e-8)
     np.testing.assert_allclose(hw, h[keep[aff]], rtol=1e-8)
     np.testing.assert_allclose(rw, rho[keep[aff]], rtol=1e-8)
     np.testing.assert_allclose(hx, h2[aff], rtol=1e-8)

@@ -1020,13 +1020,17 @@ def _dw_deps(r2, h):
 
 
 @njit(cache=True, parallel=True)
-def _softening_xi(targets, offs, nbr, pos, mass, eps, spos, smass, seps, G, xi):
+def _softening_xi(targets, offs, nbr, pos, mass, eps, floor, spos, smass, seps, G, xi):
     """xi[a] = d/d eps_i of sum_j m_j phi(r_ij, max(eps_i, eps_j)) for i = targets[a], over
     the j of row a (which must hold every j with r_ij < 2.8 eps_i) and the sinks: only the
-    pairs whose softening is eps_i (eps_j < eps_i) depend on it."""
+    pairs whose softening is eps_i (eps_j < eps_i) depend on it. 0 for particles at the
+    softening floor (their eps does not follow H: chi = 0)."""
     for a in prange(targets.shape[0]):
         i = targets[a]
         ei = eps[i]
+        if not ei > floor:
+            xi[a] = 0.0
+            continue
         h = H_FACTOR * ei
         s = 0.0
         for p in range(offs[a], offs[a + 1]):
@@ -1070,7 +1074,7 @@ def softening_grad_h(targets, offs, nbr, pos, mass, h, rho, omega, eps, floor, n
     if t.shape[0]:
         with one_thread(t.shape[0] < 256):
             _softening_xi(t, np.ascontiguousarray(offs, dtype=np.int64), np.ascontiguousarray(nbr, dtype=np.int64),
-                          pos, mass, eps, np.ascontiguousarray(spos, dtype=np.float64).reshape(-1, 3),
+                          pos, mass, eps, float(floor), np.ascontiguousarray(spos, dtype=np.float64).reshape(-1, 3),
                           np.ascontiguousarray(smass, dtype=np.float64), np.ascontiguousarray(seps, dtype=np.float64),
                           float(G), xi)
     ht = h[t]

@@ -541,14 +541,16 @@ def removed_density(pos, h, rpos, rmass, box, ndim, kid):
 
 
 @njit(cache=True, parallel=True)
-def survivor_densities(pos, mass, h, gone, idx, etad, ndim, kid, box, tol, hmax, search):
+def survivor_densities(pos, mass, h, rho, current, gone, idx, etad, ndim, kid, box, tol, hmax,
+                       search):
     """H and rho of the particles ``idx`` (into ``pos``) solved at these positions twice: with
     every particle in their sums, and without the particles flagged ``gone`` (a sink event
     between synchronisation points). Candidates within ``search`` H_i (minimum image where
     box > 0; a local grid of the particles near ``idx`` otherwise), each solve as ``density``
-    solves (``_solve_one``, from H_i). Returns ``(H_with, rho_with, H_without, rho_without,
-    ok)``; ok is False where a root lay beyond the candidate radius. For the few survivors
-    whose sums held removed gas."""
+    solves (``_solve_one``, from H_i). Where ``current[a]`` (a particle whose h and rho were
+    solved at these positions, e.g. active at this substep) the first solve is its own h and
+    rho. Returns ``(H_with, rho_with, H_without, rho_without, ok)``; ok is False where a root
+    lay beyond the candidate radius. For the few survivors whose sums held removed gas."""
     n = pos.shape[0]
     k = idx.shape[0]
     hw = np.zeros(k)
@@ -622,8 +624,11 @@ def survivor_densities(pos, mass, h, gone, idx, etad, ndim, kid, box, tol, hmax,
                                 nb += 1
         rb = np.empty(na)
         tt = np.empty((2, na))
-        H1, r1, _, _, s1 = _solve_one(r2a, ma, na, mass[i], h[i], rs, etad, ndim, kid, tol, 50,
-                                      hmax, True, rb, tt)
+        if current[a]:
+            H1, r1, s1 = h[i], rho[i], ST_DONE
+        else:
+            H1, r1, _, _, s1 = _solve_one(r2a, ma, na, mass[i], h[i], rs, etad, ndim, kid, tol, 50,
+                                          hmax, True, rb, tt)
         # (from the first root: the removed share moves it by a few percent)
         H2, r2, _, _, s2 = _solve_one(r2b, mb, nb, mass[i], H1 if s1 == ST_DONE else h[i], rs, etad,
                                       ndim, kid, tol, 50, hmax, True, rb, tt)
