@@ -65,7 +65,7 @@ import numba
 from numba import njit, prange, get_num_threads
 
 from .parallel import SMALL_ELEMENTWISE, one_thread
-from .tree import Tree, build_tree, check_finite, node_max, _gather, grid_range, local_grid
+from .tree import Tree, build_tree, check_finite, node_max, _gather, grid_range, local_grid, reach_candidates
 
 # the only fast-math flag used: fused multiply-add contraction (fewer roundings, ~7% faster
 # on the gravity sums; no reassociation, so the summation order and the bitwise
@@ -1096,27 +1096,13 @@ def _eps_change_energy(xidx, pos, mass, eps0, eps1, spos, smass, seps):
     inx = np.zeros(n, dtype=np.bool_)
     # a pair (i, j) changes only if eps_j < max(eps0_i, eps1_i), so within 2.8 times that:
     # the candidates j lie in the box of xidx grown by the largest such range
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    rmax = 0.0
+    reach = np.empty(xidx.shape[0])
     for a in range(xidx.shape[0]):
         i = xidx[a]
         inx[i] = True
-        rmax = max(rmax, H_FACTOR * max(eps0[i], eps1[i]))
-        for d in range(3):
-            lo[d] = min(lo[d], pos[i, d])
-            hi[d] = max(hi[d], pos[i, d])
-    for d in range(3):
-        lo[d] -= rmax
-        hi[d] += rmax
-    cand = np.empty(n, dtype=np.int64)
-    nc = 0
-    for j in range(n):
-        if (pos[j, 0] >= lo[0] and pos[j, 0] <= hi[0] and pos[j, 1] >= lo[1]
-                and pos[j, 1] <= hi[1] and pos[j, 2] >= lo[2] and pos[j, 2] <= hi[2]):
-            cand[nc] = j
-            nc += 1
-    start, items, dims, side = local_grid(pos, cand[:nc], lo, hi, rmax)
+        reach[a] = H_FACTOR * max(eps0[i], eps1[i])
+    cand, lo, hi, rmax = reach_candidates(pos, xidx, reach)
+    start, items, dims, side = local_grid(pos, cand, lo, hi, rmax)
     part = np.zeros(xidx.shape[0])
     for a in prange(xidx.shape[0]):
         i = xidx[a]

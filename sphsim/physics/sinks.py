@@ -70,7 +70,7 @@ from .gravity import H_FACTOR, _pair
 from .density import ST_DONE, _solve_one
 from .kernels import kernel_norm, kernel_shape
 from .parallel import SMALL_ELEMENTWISE, one_thread
-from .tree import _box_dist2, grid_range, local_grid
+from .tree import _box_dist2, grid_range, local_grid, reach_candidates
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -551,7 +551,6 @@ def survivor_densities(pos, mass, h, rho, current, gone, idx, etad, ndim, kid, b
     solved at these positions, e.g. active at this substep) the first solve is its own h and
     rho. Returns ``(H_with, rho_with, H_without, rho_without, ok)``; ok is False where a root
     lay beyond the candidate radius. For the few survivors whose sums held removed gas."""
-    n = pos.shape[0]
     k = idx.shape[0]
     hw = np.zeros(k)
     rw = np.zeros(k)
@@ -560,26 +559,11 @@ def survivor_densities(pos, mass, h, rho, current, gone, idx, etad, ndim, kid, b
     ok = np.ones(k, dtype=np.bool_)
     per = box[0] > 0.0 or box[1] > 0.0 or box[2] > 0.0
     # the particles within reach of any query, binned (or all of them in a periodic box)
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    rmax = 0.0
+    reach = np.empty(k)
     for a in range(k):
-        i = idx[a]
-        rmax = max(rmax, search * h[i])
-        for d in range(3):
-            lo[d] = min(lo[d], pos[i, d])
-            hi[d] = max(hi[d], pos[i, d])
-    for d in range(3):
-        lo[d] -= rmax
-        hi[d] += rmax
-    cand = np.empty(n, dtype=np.int64)
-    nc = 0
-    for j in range(n):
-        if per or (pos[j, 0] >= lo[0] and pos[j, 0] <= hi[0] and pos[j, 1] >= lo[1]
-                   and pos[j, 1] <= hi[1] and pos[j, 2] >= lo[2] and pos[j, 2] <= hi[2]):
-            cand[nc] = j
-            nc += 1
-    cand = cand[:nc]
+        reach[a] = search * h[idx[a]]
+    cand, lo, hi, rmax = reach_candidates(pos, idx, reach, per)
+    nc = cand.shape[0]
     if per:
         start = np.array([0, nc], dtype=np.int64)
         items = cand

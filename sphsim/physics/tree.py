@@ -847,6 +847,34 @@ def local_grid(pos, cand, lo, hi, cell, max_dims=64):
     return start, items, dims, side
 
 
+@njit(cache=True)
+def reach_candidates(pos, idx, reach, everything=False):
+    """The particles within the bounding box of ``pos[idx]`` grown by max(reach) (all of them
+    with ``everything``, e.g. in a periodic box): returns ``(cand, lo, hi, rmax)``, with
+    [lo, hi] that grown box, for ``local_grid``."""
+    n = pos.shape[0]
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    rmax = 0.0
+    for a in range(idx.shape[0]):
+        i = idx[a]
+        rmax = max(rmax, reach[a])
+        for d in range(3):
+            lo[d] = min(lo[d], pos[i, d])
+            hi[d] = max(hi[d], pos[i, d])
+    for d in range(3):
+        lo[d] -= rmax
+        hi[d] += rmax
+    cand = np.empty(n, dtype=np.int64)
+    nc = 0
+    for j in range(n):
+        if everything or (pos[j, 0] >= lo[0] and pos[j, 0] <= hi[0] and pos[j, 1] >= lo[1]
+                          and pos[j, 1] <= hi[1] and pos[j, 2] >= lo[2] and pos[j, 2] <= hi[2]):
+            cand[nc] = j
+            nc += 1
+    return cand[:nc], lo, hi, rmax
+
+
 @njit(cache=True, inline="always")
 def grid_range(x, r, lo, dims, side, d):
     """First and last cell index along axis d of the grid of ``local_grid`` that a sphere of
